@@ -1,0 +1,5 @@
+name: ant
+id: Ant-v5
+kwargs: {}
+num_envs: 1
+max_episode_steps: null

@@ -1,0 +1,5 @@
+name: hopper
+id: Hopper-v5
+kwargs: {}
+num_envs: 1
+max_episode_steps: null

@@ -1,0 +1,5 @@
+name: humanoid
+id: Humanoid-v5
+kwargs: {}
+num_envs: 1
+max_episode_steps: null

@@ -1,0 +1,121 @@
+"""TD3 agent; DDPG is the same agent with one critic, policy_delay=1 and no target smoothing.
+
+Per gradient step on a batch (s, a, r, s', terminated):
+    a~' = clip(mu_targ(s') + clip(N(0, target_noise), -c, c), -1, 1)     (skipped when target_noise == 0)
+    y   = reward_scale * r + gamma * (1 - terminated) * min_i Q_targ_i(s', a~')
+    critic loss = sum_i mean((Q_i(s, a) - y)^2)
+and every policy_delay-th critic update: actor loss = -mean(Q_1(s, mu(s))), then the soft update of all targets
+theta' <- tau * theta + (1 - tau) * theta'. ``update`` returns detached metric tensors and never syncs the device.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from rl_cli.buffer import Batch
+from rl_cli.networks import Actor, CriticEnsemble
+from rl_cli.normalizer import ObsNormalizer
+
+
+def _adam(params, lr: float, weight_decay: float = 0.0) -> torch.optim.Adam:
+    return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, foreach=True)
+
+
+def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """theta' <- tau * theta + (1 - tau) * theta', for all parameters at once."""
+    target_params = list(target.parameters())
+    online_params = list(online.parameters())
+    torch._foreach_lerp_(target_params, online_params, tau)
+
+
+class TD3Agent:
+    def __init__(self, actor: Actor, critic: CriticEnsemble, obs_normalizer: ObsNormalizer, *,
+                 gamma: float, tau: float, policy_delay: int, target_noise: float, target_noise_clip: float,
+                 lr_actor: float, lr_critic: float, critic_weight_decay: float = 0.0,
+                 reward_scale: float = 1.0, grad_clip_norm: float | None = None,
+                 device: str | torch.device = "cpu", seed: int = 0):
+        self.device = torch.device(device)
+        self.actor = actor.to(self.device)
+        self.critic = critic.to(self.device)
+        self.obs_normalizer = obs_normalizer.to(self.device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_opt = _adam(self.actor.parameters(), lr_actor)
+        self.critic_opt = _adam(self.critic.parameters(), lr_critic, critic_weight_decay)
+        self.gamma, self.tau, self.policy_delay = gamma, tau, policy_delay
+        self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
+        self.reward_scale, self.grad_clip_norm = reward_scale, grad_clip_norm
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.updates = 0  # critic updates so far; the actor updates on every policy_delay-th
+
+    @torch.no_grad()
+    def act(self, obs: Tensor) -> Tensor:
+        """Deterministic action mu(s) in [-1, 1] for a batch of raw observations."""
+        return self.actor(self.obs_normalizer(obs))
+
+    def target_action(self, next_obs: Tensor) -> Tensor:
+        """mu_targ(s') with clipped smoothing noise (TD3); plain mu_targ(s') when target_noise == 0 (DDPG)."""
+        action = self.actor_target(next_obs)
+        if self.target_noise > 0:
+            eps = torch.randn(action.shape, generator=self.generator, device=self.device)
+            eps = (eps * self.target_noise).clamp(-self.target_noise_clip, self.target_noise_clip)
+            action = (action + eps).clamp(-1.0, 1.0)
+        return action
+
+    @torch.no_grad()
+    def td_target(self, rew: Tensor, next_obs: Tensor, terminated: Tensor) -> Tensor:
+        """y = reward_scale * r + gamma * (1 - terminated) * min_i Q_targ_i(s', a~'), shape [B, 1]."""
+        q_next = self.critic_target(next_obs, self.target_action(next_obs)).amin(dim=0)
+        return self.reward_scale * rew.unsqueeze(-1) + self.gamma * (1.0 - terminated.unsqueeze(-1)) * q_next
+
+    def _step(self, optimizer: torch.optim.Optimizer, loss: Tensor, module: nn.Module) -> None:
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.grad_clip_norm is not None:
+            nn.utils.clip_grad_norm_(module.parameters(), self.grad_clip_norm, foreach=True)
+        optimizer.step()
+
+    def update(self, batch: Batch) -> dict[str, Tensor]:
+        """One critic update, and the delayed actor + target update when it is due."""
+        obs = self.obs_normalizer(batch.obs)
+        next_obs = self.obs_normalizer(batch.next_obs)
+        y = self.td_target(batch.rew, next_obs, batch.terminated)
+        q = self.critic(obs, batch.act)
+        critic_loss = (q - y).pow(2).mean(dim=(1, 2)).sum()
+        self._step(self.critic_opt, critic_loss, self.critic)
+        self.updates += 1
+        metrics = {"critic_loss": critic_loss.detach(), "q_mean": q.detach().mean(),
+                   "target_q_mean": y.mean()}
+        if self.updates % self.policy_delay == 0:
+            actor_loss = -self.critic.q1_frozen(obs, self.actor(obs)).mean()
+            self._step(self.actor_opt, actor_loss, self.actor)
+            with torch.no_grad():
+                soft_update(self.actor_target, self.actor, self.tau)
+                soft_update(self.critic_target, self.critic, self.tau)
+            metrics["actor_loss"] = actor_loss.detach()
+        return metrics
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "obs_normalizer": self.obs_normalizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for name in ("actor", "critic", "actor_target", "critic_target", "obs_normalizer"):
+            getattr(self, name).load_state_dict(state[name])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.generator.set_state(state["generator"])
+        self.updates = int(state["updates"])

@@ -1,0 +1,115 @@
+"""Preallocated replay buffer that stores each observation once.
+
+Rows form a ring. A transition row holds (s_t, a_t, r_t, terminated_t) and a pointer ``next_row`` to the row whose
+observation is s_{t+1}: normally the next transition row of the same env, and at an episode end an observation-only
+row holding the true final observation (gymnasium's ``final_obs``), which is never sampled as a transition itself.
+So obs and next_obs are not stored twice; one row per episode end is the only overhead.
+
+A row is sampleable once its successor is known. Overwriting in ring order is safe: a row's successor is always
+written after it, so the predecessor is overwritten first. Sampling is uniform over sampleable rows (rejection of
+the few that are not), drawn from the buffer's own torch Generator.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+class Batch(NamedTuple):
+    obs: Tensor
+    act: Tensor
+    rew: Tensor
+    next_obs: Tensor
+    terminated: Tensor
+
+
+class ReplayBuffer:
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, num_envs: int = 1,
+                 device: str | torch.device = "cpu", seed: int = 0):
+        if capacity < 4 * num_envs:
+            raise ValueError(f"replay buffer capacity {capacity} must be >= 4 * num_envs ({4 * num_envs})")
+        self.capacity, self.num_envs, self.device = capacity, num_envs, torch.device(device)
+        self.obs = torch.zeros(capacity, obs_dim, dtype=torch.float32, device=self.device)
+        self.act = torch.zeros(capacity, act_dim, dtype=torch.float32, device=self.device)
+        self.rew = torch.zeros(capacity, dtype=torch.float32, device=self.device)
+        self.terminated = torch.zeros(capacity, dtype=torch.bool, device=self.device)
+        self.next_row = torch.full((capacity,), -1, dtype=torch.int64, device=self.device)
+        self.sampleable = torch.zeros(capacity, dtype=torch.bool, device=self.device)
+        self.pending = np.full(num_envs, -1, dtype=np.int64)  # per env: row still waiting for its s_{t+1}
+        self.pos = 0  # next row to write
+        self.size = 0  # rows written so far, capped at capacity
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    def nbytes(self) -> int:
+        """Bytes held by the preallocated storage."""
+        tensors = (self.obs, self.act, self.rew, self.terminated, self.next_row, self.sampleable)
+        return sum(t.element_size() * t.nelement() for t in tensors)
+
+    def _claim(self, n: int) -> Tensor:
+        rows = (self.pos + torch.arange(n, device=self.device)) % self.capacity
+        self.pos = (self.pos + n) % self.capacity
+        self.size = min(self.capacity, self.size + n)
+        self.sampleable[rows] = False
+        self.next_row[rows] = -1
+        return rows
+
+    def add(self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray, terminated: np.ndarray,
+            ended: np.ndarray, final_obs: np.ndarray) -> None:
+        """Store one vector step: s_t, a_t, r_t, terminated_t for every env.
+
+        ``ended`` marks envs whose episode ended at this step (terminated or truncated); ``final_obs[ended]`` is
+        their true last observation. For the other envs s_{t+1} arrives as ``obs`` of the next call.
+        """
+        ended = np.asarray(ended, dtype=bool)
+        rows = self._claim(self.num_envs)
+        rows_np = rows.cpu().numpy()
+        waiting = self.pending >= 0
+        if waiting.any():
+            self._link(self.pending[waiting], rows_np[waiting])
+        self.obs[rows] = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        self.act[rows] = torch.as_tensor(act, dtype=torch.float32, device=self.device)
+        self.rew[rows] = torch.as_tensor(rew, dtype=torch.float32, device=self.device)
+        self.terminated[rows] = torch.as_tensor(terminated, dtype=torch.bool, device=self.device)
+        self.pending = np.where(ended, -1, rows_np)
+        if ended.any():
+            final_rows = self._claim(int(ended.sum()))
+            self.obs[final_rows] = torch.as_tensor(np.stack(final_obs[ended]), dtype=torch.float32,
+                                                   device=self.device)
+            self._link(rows_np[ended], final_rows.cpu().numpy())
+
+    def _link(self, rows: np.ndarray, successors: np.ndarray) -> None:
+        rows_t = torch.as_tensor(rows, device=self.device)
+        self.next_row[rows_t] = torch.as_tensor(successors, device=self.device)
+        self.sampleable[rows_t] = True
+
+    def sample(self, batch_size: int) -> Batch:
+        """Uniform sample (with replacement) of stored transitions."""
+        if self.size == 0 or not bool(self.sampleable[: self.size].any()):
+            raise RuntimeError("replay buffer holds no complete transition yet")
+        chosen: list[Tensor] = []
+        missing = batch_size
+        while missing > 0:
+            cand = torch.randint(0, self.size, (missing,), generator=self.generator, device=self.device)
+            cand = cand[self.sampleable[cand]]
+            chosen.append(cand)
+            missing -= cand.numel()
+        idx = chosen[0] if len(chosen) == 1 else torch.cat(chosen)
+        return Batch(self.obs[idx], self.act[idx], self.rew[idx], self.obs[self.next_row[idx]],
+                     self.terminated[idx].float())
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"obs": self.obs, "act": self.act, "rew": self.rew, "terminated": self.terminated,
+                "next_row": self.next_row, "sampleable": self.sampleable,
+                "pending": torch.as_tensor(self.pending), "pos": self.pos, "size": self.size,
+                "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for name in ("obs", "act", "rew", "terminated", "next_row", "sampleable"):
+            getattr(self, name).copy_(state[name])
+        self.pending = state["pending"].numpy().astype(np.int64)
+        self.pos, self.size = int(state["pos"]), int(state["size"])
+        self.generator.set_state(state["generator"])

@@ -1,0 +1,128 @@
+"""cfg -> components. The only module that turns config into objects (and the only caller of instantiate)."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import VectorEnv
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from rl_cli.agent import TD3Agent
+from rl_cli.buffer import ReplayBuffer
+from rl_cli.checkpoint import Checkpointer
+from rl_cli.envs import make_env, make_vector_env
+from rl_cli.logger import RunLogger
+from rl_cli.networks import Actor, CriticEnsemble
+from rl_cli.noise import ExplorationNoise
+from rl_cli.normalizer import ObsNormalizer
+from rl_cli.schema import ConfigError
+
+ALLOWED_TARGET_PREFIX = "rl_cli."
+
+
+@dataclass
+class LoopSettings:
+    """Plain numbers the loop needs; everything else it receives already built."""
+
+    seed: int
+    total_steps: int
+    learning_starts: int
+    batch_size: int
+    utd: float
+    eval_every: int
+    eval_episodes: int
+    eval_seed: int
+    checkpoint_every: int
+    log_every: int
+    config: dict[str, Any]
+
+
+@dataclass
+class Components:
+    envs: VectorEnv
+    eval_env: gym.Env
+    agent: TD3Agent
+    buffer: ReplayBuffer
+    noise: ExplorationNoise
+    warmup_rng: np.random.Generator
+    logger: RunLogger
+    checkpointer: Checkpointer
+
+    def close(self) -> None:
+        self.logger.close()
+        self.envs.close()
+        self.eval_env.close()
+
+
+def resolve_device(name: str) -> torch.device:
+    name = str(getattr(name, "value", name))
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device='cuda' is not available on this machine: use device=cpu or device=auto")
+    return torch.device(name)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def instantiate_safely(node: DictConfig, **kwargs: Any) -> Any:
+    """instantiate() restricted to rl_cli's own classes, so a tampered config cannot name arbitrary code."""
+    target = str(node.get("_target_", ""))
+    if not target.startswith(ALLOWED_TARGET_PREFIX):
+        raise ConfigError(f"_target_={target!r} is not allowed: only classes inside rl_cli may be built")
+    return instantiate(node, **kwargs)
+
+
+def build_agent(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device) -> TD3Agent:
+    net, algo = cfg.network, cfg.algo
+    hidden = list(net.hidden_sizes)
+    actor = Actor(obs_dim, act_dim, hidden, net.activation, net.layer_norm)
+    critic = CriticEnsemble(obs_dim, act_dim, hidden, algo.n_critics, net.activation, net.layer_norm)
+    normalizer = ObsNormalizer(obs_dim, enabled=algo.obs_norm, clip=algo.obs_norm_clip)
+    return TD3Agent(
+        actor, critic, normalizer, gamma=algo.gamma, tau=algo.tau, policy_delay=algo.policy_delay,
+        target_noise=algo.target_noise, target_noise_clip=algo.target_noise_clip, lr_actor=algo.lr_actor,
+        lr_critic=algo.lr_critic, critic_weight_decay=algo.critic_weight_decay, reward_scale=algo.reward_scale,
+        grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1,
+    )
+
+
+def build(cfg: DictConfig, run_dir: Path) -> tuple[Components, LoopSettings]:
+    """Seed, then build envs, agent, buffer, noise, logger and checkpointer for one run."""
+    device = resolve_device(cfg.device)
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
+    env_cfg = cfg.env
+    kwargs = OmegaConf.to_container(env_cfg.kwargs, resolve=True)
+    envs = make_vector_env(env_cfg.id, env_cfg.num_envs, kwargs, env_cfg.max_episode_steps)
+    eval_env = make_env(env_cfg.id, kwargs, env_cfg.max_episode_steps)
+    obs_dim = int(np.prod(envs.single_observation_space.shape))
+    act_dim = int(np.prod(envs.single_action_space.shape))
+    agent = build_agent(cfg, obs_dim, act_dim, device)
+    buffer = ReplayBuffer(cfg.algo.buffer_size, obs_dim, act_dim, env_cfg.num_envs, device, seed=cfg.seed + 2)
+    noise = instantiate_safely(cfg.noise, num_envs=env_cfg.num_envs, act_dim=act_dim, seed=cfg.seed + 3)
+    components = Components(
+        envs=envs, eval_env=eval_env, agent=agent, buffer=buffer, noise=noise,
+        warmup_rng=np.random.default_rng(cfg.seed + 4),
+        logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress), checkpointer=Checkpointer(run_dir),
+    )
+    settings = LoopSettings(
+        seed=cfg.seed, total_steps=cfg.total_steps, learning_starts=cfg.learning_starts,
+        batch_size=cfg.algo.batch_size, utd=cfg.algo.utd, eval_every=cfg.eval.every,
+        eval_episodes=cfg.eval.episodes, eval_seed=cfg.seed + cfg.eval.seed_offset,
+        checkpoint_every=cfg.checkpoint.every, log_every=cfg.log.every,
+        config=OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
+    )
+    return components, settings

@@ -1,0 +1,135 @@
+"""Run logs: TensorBoard scalars under tb/, train.csv and eval.csv, and console progress.
+
+eval.csv holds only what the seed determines, so same-seed CPU runs write the same bytes; timings go to train.csv
+and TensorBoard. The console shows a live bar on a terminal and plain periodic lines otherwise.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TextIO
+
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+TRAIN_FIELDS = ("step", "updates", "episodes", "episode_return", "episode_length", "critic_loss", "actor_loss",
+                "q_mean", "target_q_mean", "sigma", "sps", "time_s")
+EVAL_FIELDS = ("step", "episodes", "return_mean", "return_std", "return_min", "return_max", "length_mean")
+
+# CSV column -> TensorBoard tag
+TB_TAGS = {
+    "episode_return": "train/episode_return", "episode_length": "train/episode_length",
+    "critic_loss": "loss/critic", "actor_loss": "loss/actor", "q_mean": "q/mean", "target_q_mean": "q/target_mean",
+    "sigma": "train/sigma", "sps": "perf/sps", "return_mean": "eval/return_mean", "return_std": "eval/return_std",
+    "length_mean": "eval/length_mean",
+}
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header; flushed after every row so a crash loses nothing written."""
+
+    def __init__(self, path: Path, fields: tuple[str, ...]):
+        self.fields = fields
+        new = not path.exists() or path.stat().st_size == 0
+        self.file: TextIO = open(path, "a", newline="")
+        self.writer = csv.writer(self.file, lineterminator="\n")
+        if new:
+            self.writer.writerow(fields)
+            self.file.flush()
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        self.writer.writerow([_fmt(row.get(name)) for name in self.fields])
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+class Progress:
+    """tqdm bar on a terminal; otherwise a plain line about every 5% of the run."""
+
+    def __init__(self, total: int, enabled: bool, stream: TextIO | None = None):
+        self.stream = stream or sys.stdout
+        self.total = total
+        self.enabled = enabled
+        self.bar = tqdm(total=total, unit="step", dynamic_ncols=True, file=self.stream) \
+            if enabled and self.stream.isatty() else None
+        self.every = max(1, total // 20)
+        self.last_line = 0
+        self.start = time.perf_counter()
+        self.step = 0
+
+    def update(self, step: int, sps: float | None, last_eval: float | None) -> None:
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.update(step - self.bar.n)
+            post = {} if sps is None else {"sps": f"{sps:.0f}"}
+            if last_eval is not None:
+                post["eval"] = f"{last_eval:.1f}"
+            self.bar.set_postfix(post, refresh=False)
+        elif step // self.every > self.last_line // self.every or step >= self.total:
+            self.last_line = step
+            elapsed = time.perf_counter() - self.start
+            eta = elapsed / max(step, 1) * (self.total - step)
+            parts = [f"step {step}/{self.total}", f"elapsed {elapsed:.0f}s", f"eta {eta:.0f}s"]
+            if sps is not None:
+                parts.append(f"sps {sps:.0f}")
+            if last_eval is not None:
+                parts.append(f"last eval {last_eval:.2f}")
+            print("  ".join(parts), file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class RunLogger:
+    def __init__(self, run_dir: Path, total_steps: int, progress: bool = True):
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.tb = SummaryWriter(log_dir=str(self.run_dir / "tb"))
+        self.train_csv = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS)
+        self.eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
+        self.progress = Progress(total_steps, progress)
+        self.last_eval: float | None = None
+        self.last_sps: float | None = None
+
+    def _scalars(self, step: int, row: Mapping[str, Any]) -> None:
+        for key, value in row.items():
+            tag = TB_TAGS.get(key)
+            if tag is not None and value is not None and math.isfinite(value):
+                self.tb.add_scalar(tag, value, step)
+
+    def log_train(self, row: Mapping[str, Any]) -> None:
+        self.train_csv.write(row)
+        self._scalars(row["step"], row)
+        self.last_sps = row.get("sps")
+
+    def log_eval(self, row: Mapping[str, Any]) -> None:
+        self.eval_csv.write(row)
+        self._scalars(row["step"], row)
+        self.last_eval = row["return_mean"]
+        self.tb.flush()
+
+    def log_progress(self, step: int) -> None:
+        self.progress.update(step, self.last_sps, self.last_eval)
+
+    def close(self) -> None:
+        self.progress.close()
+        self.tb.close()
+        self.train_csv.close()
+        self.eval_csv.close()

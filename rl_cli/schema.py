@@ -1,0 +1,204 @@
+"""Typed config schemas, registered in Hydra's ConfigStore, and the value checks run before anything is built.
+
+The YAML files in ``conf/`` extend these schemas through their defaults lists, so a wrong type or an unknown key is
+caught by OmegaConf at composition time; ``validate`` then checks ranges and consistency.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig
+
+
+class ConfigError(ValueError):
+    """A config value is out of range or inconsistent; the message is one line naming the key."""
+
+
+class Activation(str, Enum):
+    relu = "relu"
+    tanh = "tanh"
+    elu = "elu"
+    gelu = "gelu"
+    silu = "silu"
+    leaky_relu = "leaky_relu"
+
+
+class Device(str, Enum):
+    auto = "auto"
+    cpu = "cpu"
+    cuda = "cuda"
+
+
+@dataclass
+class AlgoConfig:
+    """TD3 hyper-parameters; DDPG is the same agent with n_critics=1, policy_delay=1, target_noise=0."""
+
+    name: str = "td3"
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    lr_actor: float = 3e-4
+    lr_critic: float = 3e-4
+    critic_weight_decay: float = 0.0
+    policy_delay: int = 2
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
+    n_critics: int = 2
+    utd: float = 1.0
+    obs_norm: bool = False
+    obs_norm_clip: float = 10.0
+    reward_scale: float = 1.0
+    grad_clip_norm: float | None = None
+
+
+@dataclass
+class NetworkConfig:
+    hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
+    activation: Activation = Activation.relu
+    layer_norm: bool = False
+
+
+@dataclass
+class EnvConfig:
+    name: str = MISSING
+    id: str = MISSING
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    num_envs: int = 1
+    max_episode_steps: int | None = None
+
+
+@dataclass
+class GaussianNoiseConfig:
+    _target_: str = "rl_cli.noise.GaussianNoise"
+    sigma: float = 0.1
+    sigma_final: float | None = None
+    decay_steps: int | None = None
+
+
+@dataclass
+class OUNoiseConfig(GaussianNoiseConfig):
+    _target_: str = "rl_cli.noise.OrnsteinUhlenbeckNoise"
+    sigma: float = 0.2
+    theta: float = 0.15
+    dt: float = 1.0
+
+
+@dataclass
+class NoNoiseConfig:
+    _target_: str = "rl_cli.noise.NoNoise"
+    sigma: float = 0.0
+
+
+@dataclass
+class EvalConfig:
+    every: int = 5000
+    episodes: int = 10
+    seed_offset: int = 10_000
+
+
+@dataclass
+class CheckpointConfig:
+    every: int = 50_000
+
+
+@dataclass
+class LogConfig:
+    every: int = 1000
+    progress: bool = True
+
+
+@dataclass
+class TrainConfig:
+    algo: AlgoConfig = MISSING
+    noise: Any = MISSING
+    network: NetworkConfig = MISSING
+    env: EnvConfig = MISSING
+    seed: int = 0
+    device: Device = Device.auto
+    threads: int | None = None
+    total_steps: int = 1_000_000
+    learning_starts: int = 25_000
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    resume: str | None = None
+
+
+def register_schemas() -> None:
+    """Put the schemas where the YAML defaults lists look for them (idempotent)."""
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    cs.store(group="schema/noise", name="gaussian", node=GaussianNoiseConfig)
+    cs.store(group="schema/noise", name="ou", node=OUNoiseConfig)
+    cs.store(group="schema/noise", name="none", node=NoNoiseConfig)
+
+
+def _require(ok: bool, key: str, allowed: str, value: Any) -> None:
+    if not ok:
+        raise ConfigError(f"{key}={value!r} is not allowed: must be {allowed}")
+
+
+def _check_positive(cfg: DictConfig, key: str) -> None:
+    value = _get(cfg, key)
+    _require(value is not None and value > 0, key, "> 0", value)
+
+
+def _get(cfg: DictConfig, key: str) -> Any:
+    node: Any = cfg
+    for part in key.split("."):
+        node = node[part]
+    return node
+
+
+def validate(cfg: DictConfig) -> None:
+    """Check ranges and consistency of a composed config; raise ConfigError naming the first bad key."""
+    algo = cfg.algo
+    for key in ("algo.lr_actor", "algo.lr_critic", "algo.batch_size", "algo.buffer_size", "algo.utd",
+                "algo.reward_scale", "algo.obs_norm_clip", "total_steps", "eval.every", "eval.episodes",
+                "checkpoint.every", "log.every", "env.num_envs"):
+        _check_positive(cfg, key)
+    for key in ("algo.gamma", "algo.tau", "algo.lr_actor", "algo.lr_critic", "algo.target_noise",
+                "algo.target_noise_clip", "algo.utd", "algo.reward_scale", "noise.sigma"):
+        value = _get(cfg, key)
+        _require(math.isfinite(value), key, "a finite number", value)
+    _require(0.0 <= algo.gamma < 1.0, "algo.gamma", "in [0, 1)", algo.gamma)
+    _require(0.0 < algo.tau <= 1.0, "algo.tau", "in (0, 1]", algo.tau)
+    _require(algo.policy_delay >= 1, "algo.policy_delay", "an integer >= 1", algo.policy_delay)
+    _require(algo.n_critics >= 1, "algo.n_critics", "an integer >= 1", algo.n_critics)
+    _require(algo.target_noise >= 0, "algo.target_noise", ">= 0 (0 turns smoothing off)", algo.target_noise)
+    _require(algo.target_noise_clip >= 0, "algo.target_noise_clip", ">= 0", algo.target_noise_clip)
+    _require(algo.critic_weight_decay >= 0, "algo.critic_weight_decay", ">= 0", algo.critic_weight_decay)
+    if algo.grad_clip_norm is not None:
+        _require(algo.grad_clip_norm > 0, "algo.grad_clip_norm", "> 0 or null (off)", algo.grad_clip_norm)
+    _require(algo.batch_size <= algo.buffer_size, "algo.batch_size",
+             f"<= algo.buffer_size ({algo.buffer_size})", algo.batch_size)
+    _require(algo.buffer_size >= 4 * cfg.env.num_envs, "algo.buffer_size",
+             f">= 4 * env.num_envs ({4 * cfg.env.num_envs})", algo.buffer_size)
+    _require(cfg.learning_starts >= 0, "learning_starts", ">= 0", cfg.learning_starts)
+    _require(cfg.learning_starts >= algo.batch_size, "learning_starts",
+             f">= algo.batch_size ({algo.batch_size}) so the first batch is full", cfg.learning_starts)
+    _require(cfg.eval.seed_offset >= 0, "eval.seed_offset", ">= 0", cfg.eval.seed_offset)
+    if cfg.threads is not None:
+        _require(cfg.threads >= 1, "threads", "an integer >= 1 or null (torch's default)", cfg.threads)
+    hidden = list(cfg.network.hidden_sizes)
+    _require(len(hidden) >= 1 and all(h >= 1 for h in hidden), "network.hidden_sizes",
+             "a non-empty list of positive integers", hidden)
+    noise = cfg.noise
+    _require(noise.sigma >= 0, "noise.sigma", ">= 0", noise.sigma)
+    if "sigma_final" in noise and (noise.sigma_final is None) != (noise.decay_steps is None):
+        raise ConfigError("noise.sigma_final and noise.decay_steps must be set together (or both null)")
+    if "sigma_final" in noise and noise.sigma_final is not None:
+        _require(noise.sigma_final >= 0, "noise.sigma_final", ">= 0", noise.sigma_final)
+        _require(noise.decay_steps > 0, "noise.decay_steps", "> 0", noise.decay_steps)
+    if "theta" in noise:
+        _require(noise.theta > 0, "noise.theta", "> 0", noise.theta)
+        _require(noise.dt > 0, "noise.dt", "> 0", noise.dt)
+    if cfg.env.max_episode_steps is not None:
+        _require(cfg.env.max_episode_steps >= 1, "env.max_episode_steps", ">= 1 or null",
+                 cfg.env.max_episode_steps)
