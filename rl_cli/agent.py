@@ -22,9 +22,11 @@ from rl_cli.normalizer import ObsNormalizer
 
 
 def _adam(params, lr: float, weight_decay: float = 0.0) -> torch.optim.Adam:
-    return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, foreach=True)
+    """Fused Adam: the same update rule as torch.optim.Adam, in one kernel over all parameters."""
+    return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
 
 
+@torch.no_grad()
 def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     """theta' <- tau * theta + (1 - tau) * theta', for all parameters at once."""
     target_params = list(target.parameters())
@@ -93,9 +95,8 @@ class TD3Agent:
         if self.updates % self.policy_delay == 0:
             actor_loss = -self.critic.q1_frozen(obs, self.actor(obs)).mean()
             self._step(self.actor_opt, actor_loss, self.actor)
-            with torch.no_grad():
-                soft_update(self.actor_target, self.actor, self.tau)
-                soft_update(self.critic_target, self.critic, self.tau)
+            soft_update(self.actor_target, self.actor, self.tau)
+            soft_update(self.critic_target, self.critic, self.tau)
             metrics["actor_loss"] = actor_loss.detach()
         return metrics
 

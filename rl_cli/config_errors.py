@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import re
+import dataclasses
 
 from hydra.errors import HydraException
 from omegaconf.errors import OmegaConfBaseException
 
 from rl_cli.schema import ConfigError
-
-_NOISE_LINES = re.compile(r"^(object_type=|Config search path|provider=|Set the environment variable)")
 
 
 def _chain(exc: BaseException) -> list[BaseException]:
@@ -25,15 +23,39 @@ def is_config_error(exc: BaseException) -> bool:
     return any(isinstance(e, ConfigError | OmegaConfBaseException | HydraException) for e in _chain(exc))
 
 
+def _allowed_keys(exc: OmegaConfBaseException) -> str:
+    """For an unknown key: the keys its schema does have."""
+    schema = getattr(exc, "object_type", None)
+    if "not in" not in str(exc) or not dataclasses.is_dataclass(schema):
+        return ""
+    names = [f.name for f in dataclasses.fields(schema) if not f.name.startswith("_")]
+    return f" (allowed keys: {', '.join(names)})"
+
+
+def _composition_message(text: str) -> str:
+    """Hydra's 'Could not find' report lists the options one per tab-indented line; fold them into one."""
+    lines = [line for line in text.splitlines() if line.strip()]
+    head: list[str] = []
+    options: list[str] = []
+    for line in lines:
+        if line.startswith("Config search path"):
+            break
+        if line.startswith(("\t", "    ")):
+            options.append(line.strip())
+        else:
+            head.append(line.strip().removeprefix("In 'train': "))
+    message = "; ".join(head)
+    return f"{message} {', '.join(options)}" if options else message
+
+
 def format_config_error(exc: BaseException) -> str:
-    """One line: the messages of the exception chain, without OmegaConf/Hydra boilerplate lines."""
-    for e in _chain(exc):
+    chain = _chain(exc)
+    for e in chain:
         if isinstance(e, ConfigError):
             return str(e)
-    parts: list[str] = []
-    for e in _chain(exc):
-        for line in str(e).splitlines():
-            line = line.strip()
-            if line and not _NOISE_LINES.match(line) and line not in parts:
-                parts.append(line)
-    return "; ".join(parts).replace("\t", "")
+    for e in chain:
+        key = getattr(e, "full_key", None)
+        if isinstance(e, OmegaConfBaseException) and key:
+            first = str(e).splitlines()[0].strip()
+            return f"{key}: {first}{_allowed_keys(e)}"
+    return _composition_message(str(chain[0]))

@@ -37,22 +37,33 @@ def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
     return final_return if math.isfinite(final_return) else float("-inf")
 
 
+_SHOW_FULL_ERRORS = os.environ.get("HYDRA_FULL_ERROR") == "1"
+
+
+def _exit_on_config_error(exc: BaseException) -> None:
+    """Config mistakes become one line on stderr and exit code 2; HYDRA_FULL_ERROR=1 keeps the traceback."""
+    if _SHOW_FULL_ERRORS or not is_config_error(exc):
+        raise exc
+    print(f"error: {format_config_error(exc)}", file=sys.stderr)
+    sys.exit(2)
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="train")
 def hydra_main(cfg: DictConfig) -> float:
-    return train(cfg)
+    try:
+        return train(cfg)
+    except Exception as exc:  # exits before Hydra adds its own multi-line report
+        _exit_on_config_error(exc)
+        raise
 
 
 def cli() -> None:
-    """Console entry: config mistakes become one line on stderr and exit code 2 (HYDRA_FULL_ERROR=1 shows all)."""
-    show_full = os.environ.get("HYDRA_FULL_ERROR") == "1"
-    os.environ["HYDRA_FULL_ERROR"] = "1"  # let errors reach us instead of Hydra's multi-line report
+    """Console entry for rl-train."""
+    os.environ["HYDRA_FULL_ERROR"] = "1"  # composition errors reach us instead of Hydra's multi-line report
     try:
         hydra_main()
     except Exception as exc:
-        if show_full or not is_config_error(exc):
-            raise
-        print(f"error: {format_config_error(exc)}", file=sys.stderr)
-        sys.exit(2)
+        _exit_on_config_error(exc)
 
 
 if __name__ == "__main__":

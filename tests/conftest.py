@@ -1,0 +1,42 @@
+"""Shared fixtures: compose configs the way rl-train does, and run the real CLI in a subprocess."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from rl_cli.paths import CONF_DIR
+from rl_cli.schema import register_schemas
+
+REPO = Path(__file__).resolve().parents[1]
+RL_TRAIN = Path(sys.executable).parent / "rl-train"
+
+# A few hundred steps on Pendulum: enough to exercise warm-up, updates, eval, logs and checkpoints.
+TINY = ["env=pendulum", "total_steps=400", "learning_starts=200", "algo.batch_size=64", "eval.every=200",
+        "eval.episodes=2", "log.every=100", "checkpoint.every=200", "log.progress=false", "threads=1"]
+
+
+def compose_cfg(overrides: Sequence[str] = ()) -> DictConfig:
+    register_schemas()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="train", overrides=list(overrides))
+
+
+def run_cli(args: Sequence[str], cwd: Path, env: dict[str, str] | None = None,
+            exe: Path = RL_TRAIN, timeout: float = 600) -> subprocess.CompletedProcess:
+    full_env = {**os.environ, **(env or {})}
+    full_env.pop("HYDRA_FULL_ERROR", None)
+    return subprocess.run([str(exe), *args], cwd=cwd, env=full_env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture
+def tiny_overrides() -> list[str]:
+    return list(TINY)

@@ -1,0 +1,122 @@
+"""Every group option composes and builds; bad input fails with one line naming the key."""
+
+from __future__ import annotations
+
+import pytest
+from omegaconf import OmegaConf
+
+from rl_cli.build import build
+from rl_cli.noise import GaussianNoise, NoNoise, OrnsteinUhlenbeckNoise
+from rl_cli.paths import CONF_DIR
+from rl_cli.schema import ConfigError, validate
+
+from .conftest import TINY, compose_cfg, run_cli
+
+GROUPS = {group: sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+          for group in ("algo", "noise", "network", "env", "experiment")}
+
+
+def test_groups_hold_the_contract_options():
+    assert {"td3", "ddpg"} <= set(GROUPS["algo"])
+    assert {"gaussian", "ou", "none"} <= set(GROUPS["noise"])
+    assert "mlp" in GROUPS["network"]
+    assert {"pendulum", "inverted_pendulum", "inverted_double_pendulum", "reacher", "hopper", "halfcheetah",
+            "walker2d", "ant", "humanoid"} <= set(GROUPS["env"])
+
+
+def test_defaults_are_the_seed_table():
+    cfg = compose_cfg()
+    assert cfg.algo.name == "td3"
+    assert (cfg.algo.gamma, cfg.algo.tau, cfg.algo.batch_size, cfg.algo.buffer_size) == (0.99, 0.005, 256, 1_000_000)
+    assert (cfg.algo.lr_actor, cfg.algo.lr_critic) == (3e-4, 3e-4)
+    assert (cfg.algo.policy_delay, cfg.algo.target_noise, cfg.algo.target_noise_clip) == (2, 0.2, 0.5)
+    assert cfg.algo.n_critics == 2 and cfg.noise.sigma == 0.1
+    assert list(cfg.network.hidden_sizes) == [256, 256]
+
+
+def test_ddpg_is_td3_with_one_critic_no_delay_no_smoothing():
+    algo = compose_cfg(["algo=ddpg"]).algo
+    assert (algo.n_critics, algo.policy_delay, algo.target_noise) == (1, 1, 0.0)
+
+
+@pytest.mark.parametrize("group,option", [(g, o) for g in ("algo", "noise", "network", "env")
+                                          for o in GROUPS[g]])
+def test_every_option_composes_and_builds(group, option, tmp_path):
+    overrides = [o for o in TINY if not o.startswith("env=")] + [f"{group}={option}"]
+    if group != "env":
+        overrides.append("env=pendulum")
+    cfg = compose_cfg(overrides)
+    validate(cfg)
+    components, settings = build(cfg, tmp_path)
+    try:
+        assert components.agent.critic.n_critics == cfg.algo.n_critics
+        assert settings.total_steps == 400
+    finally:
+        components.close()
+
+
+@pytest.mark.parametrize("option,cls", [("gaussian", GaussianNoise), ("ou", OrnsteinUhlenbeckNoise),
+                                        ("none", NoNoise)])
+def test_noise_group_builds_its_class(option, cls, tmp_path):
+    cfg = compose_cfg([*TINY, f"noise={option}"])
+    components, _ = build(cfg, tmp_path)
+    try:
+        assert type(components.noise) is cls
+    finally:
+        components.close()
+
+
+def test_experiment_ddpg_lillicrap():
+    cfg = compose_cfg(["experiment=ddpg_lillicrap"])
+    assert cfg.algo.name == "ddpg" and cfg.algo.n_critics == 1
+    assert list(cfg.network.hidden_sizes) == [400, 300]
+    assert (cfg.algo.lr_actor, cfg.algo.lr_critic, cfg.algo.critic_weight_decay) == (1e-4, 1e-3, 1e-2)
+    assert (cfg.algo.batch_size, cfg.algo.tau) == (64, 1e-3)
+    assert (cfg.noise.theta, cfg.noise.sigma) == (0.15, 0.2)
+    assert OmegaConf.select(cfg, "noise._target_") == "rl_cli.noise.OrnsteinUhlenbeckNoise"
+
+
+def test_any_gymnasium_id_through_env_id(tmp_path):
+    cfg = compose_cfg([*TINY, "env.id=MountainCarContinuous-v0"])
+    components, _ = build(cfg, tmp_path)
+    try:
+        assert components.envs.single_observation_space.shape == (2,)
+    finally:
+        components.close()
+
+
+@pytest.mark.parametrize("override,key", [
+    ("algo.tau=0", "algo.tau"), ("algo.tau=1.5", "algo.tau"), ("algo.gamma=1.0", "algo.gamma"),
+    ("algo.lr_actor=0", "algo.lr_actor"), ("algo.lr_critic=-1e-3", "algo.lr_critic"),
+    ("algo.policy_delay=0", "algo.policy_delay"), ("algo.n_critics=0", "algo.n_critics"),
+    ("algo.batch_size=300", "learning_starts"), ("total_steps=-5", "total_steps"),
+    ("eval.episodes=0", "eval.episodes"), ("noise.sigma=-0.1", "noise.sigma"),
+    ("algo.buffer_size=32", "algo.batch_size"), ("network.hidden_sizes=[]", "network.hidden_sizes"),
+    ("noise.sigma_final=0.01", "noise.sigma_final"),
+])
+def test_value_checks_name_the_key(override, key):
+    cfg = compose_cfg([*TINY, override])
+    with pytest.raises(ConfigError) as info:
+        validate(cfg)
+    message = str(info.value)
+    assert key in message and "\n" not in message
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["algo=sac"], "algo/sac"),
+    (["noise=pink"], "noise/pink"),
+    (["algo.tauu=0.1"], "tauu"),
+    (["algo.tau=abc"], "algo.tau"),
+    (["algo.batch_size=1.5"], "algo.batch_size"),
+    (["network.activation=swish"], "network.activation"),
+    (["algo.tau=2.0"], "algo.tau"),
+    (["env.id=NoSuchEnv-v9"], "NoSuchEnv-v9"),
+    (["env.id=CartPole-v1"], "Discrete"),
+])
+def test_cli_rejects_bad_input_with_one_line(args, needle, tmp_path):
+    result = run_cli([*TINY, *args, f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path)
+    assert result.returncode != 0
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    assert needle in lines[0] and lines[0].startswith("error: ")
+    assert not (tmp_path / "run" / "checkpoints").exists()
