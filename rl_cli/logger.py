@@ -44,7 +44,7 @@ class CsvLog:
     def __init__(self, path: Path, fields: tuple[str, ...]):
         self.fields = fields
         new = not path.exists() or path.stat().st_size == 0
-        self.file: TextIO = open(path, "a", newline="")
+        self.file: TextIO = open(path, "a", newline="")  # noqa: SIM115 (open for the whole run)
         self.writer = csv.writer(self.file, lineterminator="\n")
         if new:
             self.writer.writerow(fields)

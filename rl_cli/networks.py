@@ -6,6 +6,7 @@ products and train with one optimiser step. Each member is initialised exactly l
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -36,7 +37,7 @@ class Actor(nn.Module):
                  activation: str | Activation = Activation.relu, layer_norm: bool = False):
         super().__init__()
         sizes = [obs_dim, *hidden_sizes]
-        self.hidden = nn.ModuleList(nn.Linear(i, o) for i, o in zip(sizes[:-1], sizes[1:]))
+        self.hidden = nn.ModuleList(nn.Linear(i, o) for i, o in itertools.pairwise(sizes))
         self.norms = nn.ModuleList(nn.LayerNorm(o) for o in sizes[1:]) if layer_norm else None
         self.out = nn.Linear(sizes[-1], act_dim)
         self.act_fn = _activation(activation)
@@ -90,7 +91,7 @@ class CriticEnsemble(nn.Module):
         super().__init__()
         self.n_critics = n_critics
         sizes = [obs_dim + act_dim, *hidden_sizes, 1]
-        self.layers = nn.ModuleList(EnsembleLinear(n_critics, i, o) for i, o in zip(sizes[:-1], sizes[1:]))
+        self.layers = nn.ModuleList(EnsembleLinear(n_critics, i, o) for i, o in itertools.pairwise(sizes))
         self.norms = (nn.ModuleList(EnsembleLayerNorm(n_critics, o) for o in hidden_sizes)
                       if layer_norm else None)
         self.act_fn = _activation(activation)

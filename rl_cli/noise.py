@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 
 
 class LinearSchedule:
@@ -78,11 +79,11 @@ class OrnsteinUhlenbeckNoise(ExplorationNoise):
             self.state[np.asarray(mask, dtype=bool)] = 0.0
 
     def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "state": self.state.copy()}
+        return {**super().state_dict(), "state": torch.as_tensor(self.state.copy())}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
-        self.state = np.array(state["state"], dtype=np.float64)
+        self.state = np.asarray(state["state"], dtype=np.float64).copy()
 
 
 class NoNoise(ExplorationNoise):

@@ -100,7 +100,7 @@ def _snapshot(module):
 
 
 def _changed(before, module):
-    return any(not torch.equal(b, p) for b, p in zip(before, module.parameters()))
+    return any(not torch.equal(b, p) for b, p in zip(before, module.parameters(), strict=False))
 
 
 def test_actor_and_targets_change_exactly_every_dth_critic_update():
@@ -125,7 +125,7 @@ def test_soft_update_formula():
     online, target = Actor(OBS, ACT, HIDDEN), Actor(OBS, ACT, HIDDEN)
     before = _snapshot(target)
     soft_update(target, online, 0.25)
-    for b, o, t in zip(before, online.parameters(), target.parameters()):
+    for b, o, t in zip(before, online.parameters(), target.parameters(), strict=False):
         torch.testing.assert_close(t, 0.25 * o + 0.75 * b)
 
 

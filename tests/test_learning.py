@@ -1,0 +1,33 @@
+"""Real learning runs with stated seeds and budgets (slow; part of `make test`).
+
+References measured with Stable-Baselines3 under the same settings on this kind of machine: TD3 -171 and DDPG -156
+on Pendulum-v1 after 10k steps; TD3 holds InvertedPendulum-v5 at 1000 from 30k steps (seeds 0 and 1).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from rl_cli.train import train
+
+from .conftest import compose_cfg
+
+pytestmark = pytest.mark.slow
+
+PENDULUM = ["env=pendulum", "seed=0", "total_steps=10000", "learning_starts=1000", "eval.every=10000",
+            "eval.episodes=10", "log.progress=false"]
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg"])
+def test_pendulum_10k_steps(algo, tmp_path):
+    final = train(compose_cfg([*PENDULUM, f"algo={algo}"]), run_dir=tmp_path)
+    assert final >= -250, f"{algo} on Pendulum-v1 reached {final:.1f} after 10k steps"
+
+
+def test_td3_inverted_pendulum_within_40k_steps(tmp_path):
+    cfg = compose_cfg(["experiment=quickstart", "seed=0", "total_steps=40000", "eval.every=5000",
+                       "eval.episodes=10", "log.progress=false"])
+    train(cfg, run_dir=tmp_path)
+    rows = (tmp_path / "eval.csv").read_text().splitlines()[1:]
+    returns = [float(row.split(",")[2]) for row in rows]
+    assert max(returns) >= 950, f"TD3 on InvertedPendulum-v5 eval returns: {returns}"

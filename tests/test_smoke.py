@@ -1,0 +1,101 @@
+"""Short real runs: every algo x noise on Pendulum leaves the contract files; same seed, same eval.csv."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from rl_cli.checkpoint import load
+from rl_cli.train import train
+
+from .conftest import TINY, compose_cfg, run_cli
+
+SCALARS = {"train/episode_return", "train/episode_length", "eval/return_mean", "eval/return_std", "loss/critic",
+           "loss/actor", "q/mean", "q/target_mean", "perf/sps", "train/sigma"}
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg"])
+@pytest.mark.parametrize("noise", ["gaussian", "ou", "none"])
+def test_algo_noise_smoke_run_leaves_contract_files(algo, noise, tmp_path, capsys):
+    cfg = compose_cfg([*TINY, f"algo={algo}", f"noise={noise}"])
+    result = train(cfg, run_dir=tmp_path)
+    assert math.isfinite(result)
+    assert capsys.readouterr().out.strip().splitlines()[-1] == f"final eval return: {result}"
+    eval_lines = (tmp_path / "eval.csv").read_text().splitlines()
+    assert eval_lines[0].split(",")[:3] == ["step", "episodes", "return_mean"]
+    assert [line.split(",")[0] for line in eval_lines[1:]] == ["200", "400"]
+    assert float(eval_lines[-1].split(",")[2]) == result
+    train_lines = (tmp_path / "train.csv").read_text().splitlines()
+    assert len(train_lines) == 1 + 4
+    ckpt = load(tmp_path / "checkpoints" / "last.pt")
+    assert ckpt["counters"]["step"] == 400 and ckpt["counters"]["updates"] == 200
+    assert ckpt["config"]["algo"]["name"] == algo
+    assert set(ckpt["agent"]) >= {"actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt",
+                                  "obs_normalizer"}
+    assert (tmp_path / "checkpoints" / "best.pt").exists()
+
+    accumulator = EventAccumulator(str(tmp_path / "tb"))
+    accumulator.Reload()
+    tags = set(accumulator.Tags()["scalars"])
+    assert tags >= SCALARS, SCALARS - tags
+    evals = accumulator.Scalars("eval/return_mean")
+    assert [e.step for e in evals] == [200, 400]
+    assert evals[-1].value == pytest.approx(result, rel=1e-5)
+
+
+def test_checkpoint_restores_the_policy(tmp_path):
+    cfg = compose_cfg(TINY)
+    train(cfg, run_dir=tmp_path)
+    from rl_cli.build import build_agent
+
+    ckpt = load(tmp_path / "checkpoints" / "last.pt")
+    agent = build_agent(cfg, 3, 1, torch.device("cpu"))
+    agent.load_state_dict(ckpt["agent"])
+    obs = torch.randn(5, 3)
+    again = build_agent(cfg, 3, 1, torch.device("cpu"))
+    again.load_state_dict(ckpt["agent"])
+    assert torch.equal(agent.act(obs), again.act(obs))
+    assert agent.updates == 200
+
+
+def test_same_seed_runs_write_identical_eval_csv(tmp_path):
+    args = [*TINY, "total_steps=600", "seed=5", "noise=ou"]
+    outputs = []
+    for name in ("a", "b"):
+        result = run_cli([*args, f"hydra.run.dir={tmp_path / name}"], cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+        outputs.append((tmp_path / name / "eval.csv").read_bytes())
+    assert outputs[0] == outputs[1]
+    other = run_cli([*TINY, "total_steps=600", "seed=6", "noise=ou", f"hydra.run.dir={tmp_path / 'c'}"],
+                    cwd=tmp_path)
+    assert other.returncode == 0
+    assert (tmp_path / "c" / "eval.csv").read_bytes() != outputs[0]
+
+
+def test_cli_contract_run_dir_and_last_line(tmp_path):
+    run_dir = tmp_path / "run"
+    result = run_cli([*TINY, "env.num_envs=2", "algo.utd=0.5", f"hydra.run.dir={run_dir}"], cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert lines[0] == f"run directory: {run_dir}"
+    assert lines[-1].startswith("final eval return: ")
+    float(lines[-1].removeprefix("final eval return: "))
+    for name in (".hydra/config.yaml", "eval.csv", "train.csv", "checkpoints/last.pt"):
+        assert (run_dir / name).is_file(), name
+    assert list((run_dir / "tb").glob("events.out.tfevents.*"))
+    counters = load(run_dir / "checkpoints" / "last.pt")["counters"]
+    assert counters["step"] == 400
+    assert counters["updates"] == (400 - 200) // 2  # utd 0.5 per collected transition
+
+
+def test_obs_norm_reward_scale_grad_clip_and_sigma_decay_run(tmp_path):
+    cfg = compose_cfg([*TINY, "algo.obs_norm=true", "algo.reward_scale=0.1", "algo.grad_clip_norm=1.0",
+                       "noise.sigma_final=0.0", "noise.decay_steps=400"])
+    train(cfg, run_dir=tmp_path)
+    ckpt = load(tmp_path / "checkpoints" / "last.pt")
+    assert ckpt["agent"]["obs_normalizer"]["count"].item() == 401  # reset obs + one per step
+    sigma = [float(line.split(",")[9]) for line in (tmp_path / "train.csv").read_text().splitlines()[1:]]
+    assert sigma == pytest.approx([0.075, 0.05, 0.025, 0.0])
