@@ -39,7 +39,7 @@ class TD3Agent:
                  gamma: float, tau: float, policy_delay: int, target_noise: float, target_noise_clip: float,
                  lr_actor: float, lr_critic: float, critic_weight_decay: float = 0.0,
                  reward_scale: float = 1.0, grad_clip_norm: float | None = None,
-                 device: str | torch.device = "cpu", seed: int = 0):
+                 device: str | torch.device = "cpu", seed: int = 0, compile: bool = False):
         self.device = torch.device(device)
         self.actor = actor.to(self.device)
         self.critic = critic.to(self.device)
@@ -53,8 +53,11 @@ class TD3Agent:
         self.reward_scale, self.grad_clip_norm = reward_scale, grad_clip_norm
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.updates = 0  # critic updates so far; the actor updates on every policy_delay-th
+        if compile:  # same mathematics, fused kernels; costs compile time at the first updates
+            self.critic_loss = torch.compile(self.critic_loss)
+            self.actor_loss = torch.compile(self.actor_loss)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: Tensor) -> Tensor:
         """Deterministic action mu(s) in [-1, 1] for a batch of raw observations."""
         return self.actor(self.obs_normalizer(obs))
@@ -81,19 +84,26 @@ class TD3Agent:
             nn.utils.clip_grad_norm_(module.parameters(), self.grad_clip_norm, foreach=True)
         optimizer.step()
 
+    def critic_loss(self, obs: Tensor, act: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        """sum_i mean((Q_i(s, a) - y)^2), and the mean Q for the logs."""
+        q = self.critic(obs, act)
+        return (q - y).pow(2).mean(dim=(1, 2)).sum(), q.detach().mean()
+
+    def actor_loss(self, obs: Tensor) -> Tensor:
+        """-mean Q_1(s, mu(s)); the critic's weights are treated as constants."""
+        return -self.critic.q1_frozen(obs, self.actor(obs)).mean()
+
     def update(self, batch: Batch) -> dict[str, Tensor]:
         """One critic update, and the delayed actor + target update when it is due."""
         obs = self.obs_normalizer(batch.obs)
         next_obs = self.obs_normalizer(batch.next_obs)
         y = self.td_target(batch.rew, next_obs, batch.terminated)
-        q = self.critic(obs, batch.act)
-        critic_loss = (q - y).pow(2).mean(dim=(1, 2)).sum()
+        critic_loss, q_mean = self.critic_loss(obs, batch.act, y)
         self._step(self.critic_opt, critic_loss, self.critic)
         self.updates += 1
-        metrics = {"critic_loss": critic_loss.detach(), "q_mean": q.detach().mean(),
-                   "target_q_mean": y.mean()}
+        metrics = {"critic_loss": critic_loss.detach(), "q_mean": q_mean, "target_q_mean": y.mean()}
         if self.updates % self.policy_delay == 0:
-            actor_loss = -self.critic.q1_frozen(obs, self.actor(obs)).mean()
+            actor_loss = self.actor_loss(obs)
             self._step(self.actor_opt, actor_loss, self.actor)
             soft_update(self.actor_target, self.actor, self.tau)
             soft_update(self.critic_target, self.critic, self.tau)

@@ -94,7 +94,7 @@ def build_agent(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.devic
         actor, critic, normalizer, gamma=algo.gamma, tau=algo.tau, policy_delay=algo.policy_delay,
         target_noise=algo.target_noise, target_noise_clip=algo.target_noise_clip, lr_actor=algo.lr_actor,
         lr_critic=algo.lr_critic, critic_weight_decay=algo.critic_weight_decay, reward_scale=algo.reward_scale,
-        grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1,
+        grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1, compile=cfg.compile,
     )
 
 

@@ -16,8 +16,9 @@ from torch import Tensor, nn
 
 from rl_cli.schema import Activation
 
+# In place where autograd allows it: the activation's input (a fresh linear output) is not needed for backward.
 ACTIVATIONS = {
-    Activation.relu: F.relu,
+    Activation.relu: torch.relu_,
     Activation.tanh: torch.tanh,
     Activation.elu: F.elu,
     Activation.gelu: F.gelu,

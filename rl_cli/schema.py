@@ -122,6 +122,7 @@ class TrainConfig:
     seed: int = 0
     device: Device = Device.auto
     threads: int | None = None
+    compile: bool = False
     total_steps: int = 1_000_000
     learning_starts: int = 25_000
     eval: EvalConfig = field(default_factory=EvalConfig)

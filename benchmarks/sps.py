@@ -1,0 +1,238 @@
+"""Learning-phase env steps/s of rl_cli TD3/DDPG against Stable-Baselines3, side by side on this machine.
+
+Each measurement runs in a fresh subprocess with the same env, network sizes, batch, update ratio and thread count,
+and the libraries alternate A/B/A/B so that machine noise hits both alike; medians and ratios are printed. It also
+times the GEMM floor (only the matrix products one TD3/DDPG update cannot avoid), the replay buffer's bytes per
+transition and resident memory for a 1M Humanoid-sized buffer, and rl_cli's scaling with batch, width and num_envs.
+
+    python benchmarks/sps.py                # everything (needs the `bench` extra for SB3)
+    python benchmarks/sps.py --quick        # fewer steps and repetitions
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ENV_ID = "Hopper-v5"
+
+
+# ----------------------------------------------------------------------------------------------- workers
+def _worker_rl_cli(args: argparse.Namespace) -> float:
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    from rl_cli.build import build
+    from rl_cli.loop import train_loop
+    from rl_cli.paths import CONF_DIR
+    from rl_cli.schema import register_schemas
+
+    register_schemas()
+    overrides = [
+        f"algo={args.algo}", "env=hopper", f"env.num_envs={args.num_envs}", f"threads={args.threads}",
+        f"learning_starts={args.warmup}", f"total_steps={args.warmup + args.steps}",
+        f"algo.batch_size={args.batch}", f"network.hidden_sizes=[{args.hidden},{args.hidden}]",
+        f"eval.every={10 * (args.warmup + args.steps)}", "eval.episodes=1", "log.progress=false",
+        f"log.every={args.steps // 4}", f"checkpoint.every={10 * (args.warmup + args.steps)}",
+        f"compile={str(args.compile).lower()}",
+    ]
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(config_name="train", overrides=overrides)
+    run_dir = Path(args.run_dir)
+    components, settings = build(cfg, run_dir)
+    torch.set_num_threads(args.threads)
+    train_loop(components, settings)
+    components.close()
+    rows = (run_dir / "train.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    sps_col = header.index("sps")
+    steps_col = header.index("step")
+    # rows entirely after the warm-up: the learning phase (eval time is excluded from sps already)
+    values = [float(r.split(",")[sps_col]) for r in rows[1:]
+              if int(r.split(",")[steps_col]) - args.steps // 4 >= args.warmup]
+    return statistics.median(values)
+
+
+def _worker_sb3(args: argparse.Namespace) -> float:
+    import gymnasium as gym
+    import numpy as np
+    import torch
+    from stable_baselines3 import DDPG, TD3
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    torch.set_num_threads(args.threads)
+    env = gym.make(ENV_ID)
+    act_dim = env.action_space.shape[0]
+    cls = TD3 if args.algo == "td3" else DDPG
+    model = cls("MlpPolicy", env, learning_rate=3e-4, buffer_size=1_000_000, learning_starts=args.warmup,
+                batch_size=args.batch, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
+                action_noise=NormalActionNoise(np.zeros(act_dim), 0.1 * np.ones(act_dim)),
+                policy_kwargs={"net_arch": [args.hidden, args.hidden]}, seed=0, device="cpu", verbose=0)
+    model.learn(total_timesteps=args.warmup + 100)  # warm-up plus a few updates
+    start = time.perf_counter()
+    model.learn(total_timesteps=args.steps, reset_num_timesteps=False)
+    return args.steps / (time.perf_counter() - start)
+
+
+def _worker_gemm_floor(args: argparse.Namespace) -> float:
+    """Seconds per update of only the matrix products of one TD3 (n=2, d=2) or DDPG (n=1, d=1) update."""
+    import gymnasium as gym
+    import torch
+
+    torch.set_num_threads(args.threads)
+    env = gym.make(ENV_ID)
+    obs, act = env.observation_space.shape[0], env.action_space.shape[0]
+    b, h = args.batch, args.hidden
+    n, d = (2, 2) if args.algo == "td3" else (1, 1)
+    actor_fwd = [(b, obs, h), (b, h, h), (b, h, act)]
+    critic_fwd = [(b, obs + act, h), (b, h, h), (b, h, 1)]
+    # backward of a linear layer y = x W: dW = x^T g (k x m x n) and dx = g W^T (m x n x k)
+    def weight_grads(layers):
+        return [(k, m, nn) for m, k, nn in layers]
+
+    def input_grads(layers):
+        return [(m, nn, k) for m, k, nn in layers]
+
+    every_update = actor_fwd + n * critic_fwd  # target actor and target critics
+    every_update += n * critic_fwd + n * weight_grads(critic_fwd) + n * input_grads(critic_fwd[1:])
+    # actor step: actor fwd, Q1 fwd, dQ1/da (input grads incl. the first layer), actor weight + input grads
+    actor_step = actor_fwd + critic_fwd + input_grads(critic_fwd) + weight_grads(actor_fwd) + \
+        input_grads(actor_fwd[1:])
+
+    def make(shapes):
+        return [(torch.randn(m, k), torch.randn(k, nn)) for m, k, nn in shapes]
+
+    pairs_update, pairs_actor = make(every_update), make(actor_step)
+
+    def run(pairs, reps):
+        for _ in range(reps):
+            for x, w in pairs:
+                torch.mm(x, w)
+
+    run(pairs_update, 50)
+    run(pairs_actor, 50)
+    reps, timings = 200, []
+    for _ in range(5):
+        start = time.perf_counter()
+        run(pairs_update, reps)
+        mid = time.perf_counter()
+        run(pairs_actor, reps)
+        end = time.perf_counter()
+        timings.append((mid - start) / reps + (end - mid) / reps / d)
+    flops = sum(2 * m * k * nn for m, k, nn in every_update) + sum(2 * m * k * nn for m, k, nn in actor_step) / d
+    print(json.dumps({"mflop": flops / 1e6}), file=sys.stderr)
+    return statistics.median(timings)
+
+
+def _worker_buffer_memory(args: argparse.Namespace) -> float:
+    """Resident bytes added by a filled 1M-transition Humanoid-sized (obs 348, act 17) buffer."""
+    from rl_cli.buffer import ReplayBuffer
+
+    def rss() -> int:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+        return 0
+
+    before = rss()
+    buffer = ReplayBuffer(1_000_000, 348, 17, num_envs=1)
+    for tensor in (buffer.obs, buffer.act, buffer.rew, buffer.terminated, buffer.next_row, buffer.sampleable):
+        tensor.fill_(1)  # touch every page
+    print(json.dumps({"nbytes": buffer.nbytes()}), file=sys.stderr)
+    return float(rss() - before)
+
+
+WORKERS = {"rl_cli": _worker_rl_cli, "sb3": _worker_sb3, "gemm": _worker_gemm_floor, "memory": _worker_buffer_memory}
+
+
+# ----------------------------------------------------------------------------------------------- driver
+def measure(kind: str, **kw) -> tuple[float, dict]:
+    cmd = [sys.executable, __file__, "--worker", kind]
+    for key, value in kw.items():
+        cmd += [f"--{key.replace('_', '-')}", str(value)]
+    env = {**os.environ, "OMP_NUM_THREADS": str(kw.get("threads", 2))}
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"{kind} worker failed:\n{out.stderr[-3000:]}")
+    extra = {}
+    for line in out.stderr.splitlines():
+        if line.startswith("{"):
+            extra.update(json.loads(line))
+    return float(out.stdout.strip().splitlines()[-1]), extra
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--worker", choices=sorted(WORKERS))
+    parser.add_argument("--algo", default="td3")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--warmup", type=int, default=1000)
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--hidden", type=int, default=256)
+    parser.add_argument("--num-envs", type=int, default=1)
+    parser.add_argument("--compile", action="store_true")
+    parser.add_argument("--run-dir", default="")
+    parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--skip-sb3", action="store_true")
+    parser.add_argument("--skip-scaling", action="store_true")
+    args = parser.parse_args()
+
+    if args.worker:
+        print(WORKERS[args.worker](args))
+        return
+
+    import tempfile
+
+    if args.quick:
+        args.steps, args.reps = 1000, 2
+    common = {"threads": args.threads, "steps": args.steps, "warmup": args.warmup, "batch": args.batch,
+              "hidden": args.hidden}
+    tmp = Path(tempfile.mkdtemp(prefix="rl_cli_bench_"))
+    print(f"machine: {os.cpu_count()} cores, threads={args.threads}, env={ENV_ID}, batch={args.batch}, "
+          f"hidden={args.hidden}x2, 1 update/step, learning phase {args.steps} steps after {args.warmup} warm-up")
+    results: dict[str, dict] = {}
+    for algo in ("td3", "ddpg"):
+        ours, theirs = [], []
+        for rep in range(args.reps):
+            run_dir = tmp / f"{algo}_{rep}"
+            ours.append(measure("rl_cli", algo=algo, num_envs=1, run_dir=run_dir, **common)[0])
+            if not args.skip_sb3:
+                theirs.append(measure("sb3", algo=algo, **common)[0])
+        floor_s, info = measure("gemm", algo=algo, **common)
+        med = statistics.median(ours)
+        line = f"{algo}: rl_cli {med:.0f} steps/s (runs {', '.join(f'{v:.0f}' for v in ours)})"
+        if theirs:
+            med_sb3 = statistics.median(theirs)
+            line += f" | SB3 {med_sb3:.0f} (runs {', '.join(f'{v:.0f}' for v in theirs)}) | ratio {med / med_sb3:.2f}x"
+        line += (f" | GEMM floor {floor_s * 1e3:.2f} ms/update ({info['mflop']:.0f} MFLOP) = {1 / floor_s:.0f} "
+                 f"steps/s, rl_cli at {med * floor_s:.0%} of it")
+        print(line, flush=True)
+        results[algo] = {"rl_cli": ours, "sb3": theirs, "floor_s": floor_s}
+
+    resident, info = measure("memory")
+    per = info["nbytes"] / 1e6
+    naive = 1_000_000 * (2 * 348 * 4 + 17 * 4 + 4 + 1)
+    print(f"replay buffer, 1M Humanoid-sized (obs 348, act 17): {per:.0f} bytes/row, {resident / 1e9:.2f} GB "
+          f"resident when filled (obs and next_obs stored separately: {naive / 1e9:.2f} GB)", flush=True)
+
+    if not args.skip_scaling:
+        for label, kw in (("batch 1024", {"batch": 1024}), ("hidden 512", {"hidden": 512}),
+                          ("num_envs 4", {"num_envs": 4}), ("num_envs 8", {"num_envs": 8})):
+            params = {**common, "num_envs": 1, **kw}
+            if "num_envs" in kw:
+                params["warmup"] = max(args.warmup, 1000)
+            value, _ = measure("rl_cli", algo="td3", run_dir=tmp / label.replace(" ", "_"), **params)
+            print(f"scaling td3 {label}: {value:.0f} steps/s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
