@@ -68,7 +68,7 @@ class RefTD3:
             loss.backward()
             self.actor_opt.step()
             with torch.no_grad():
-                pairs = [(self.actor_t, self.actor)] + list(zip(self.critics_t, self.critics, strict=True))
+                pairs = [(self.actor_t, self.actor), *list(zip(self.critics_t, self.critics, strict=True))]
                 for target, online in pairs:
                     for pt, p in zip(target.parameters(), online.parameters(), strict=True):
                         pt.mul_(1 - self.tau).add_(self.tau * p)
