@@ -23,12 +23,14 @@ eval:
 
 checkpoint:
   every: 50000
+  keep: 2             # step_<N>.pt files kept (last.pt links the newest)
+  replay_buffer: true # save the buffer beside each checkpoint (false: smaller files, inexact resume)
 
 log:
   every: 1000         # env steps between rows of train.csv / TensorBoard points
   progress: true      # live bar on a terminal, plain lines otherwise
 
-resume: null
+resume: null          # auto (newest valid checkpoint in this run dir, else fresh) | <run dir> | <file.pt>
 
 hydra:
   run:

@@ -101,15 +101,21 @@ class ReplayBuffer:
         return Batch(self.obs[idx], self.act[idx], self.rew[idx], self.obs[self.next_row[idx]],
                      self.terminated[idx].float())
 
+    _STORED = ("obs", "act", "rew", "terminated", "next_row", "sampleable")
+
     def state_dict(self) -> dict[str, Any]:
-        return {"obs": self.obs, "act": self.act, "rew": self.rew, "terminated": self.terminated,
-                "next_row": self.next_row, "sampleable": self.sampleable,
-                "pending": torch.as_tensor(self.pending), "pos": self.pos, "size": self.size,
-                "generator": self.generator.get_state()}
+        """The filled rows only (views, no copy), the write position and the sampling generator."""
+        state: dict[str, Any] = {name: getattr(self, name)[: self.size] for name in self._STORED}
+        return {**state, "capacity": self.capacity, "pending": torch.as_tensor(self.pending), "pos": self.pos,
+                "size": self.size, "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        for name in ("obs", "act", "rew", "terminated", "next_row", "sampleable"):
-            getattr(self, name).copy_(state[name])
+        if int(state["capacity"]) != self.capacity or state["obs"].shape[1:] != self.obs.shape[1:]:
+            raise ValueError(f"replay buffer of capacity {state['capacity']} and obs shape "
+                             f"{tuple(state['obs'].shape[1:])} does not fit this run's buffer")
+        size = int(state["size"])
+        for name in self._STORED:
+            getattr(self, name)[:size].copy_(state[name])
         self.pending = state["pending"].numpy().astype(np.int64)
         self.pos, self.size = int(state["pos"]), int(state["size"])
         self.generator.set_state(state["generator"])

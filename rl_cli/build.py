@@ -98,8 +98,15 @@ def build_agent(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.devic
     )
 
 
-def build(cfg: DictConfig, run_dir: Path) -> tuple[Components, LoopSettings]:
-    """Seed, then build envs, agent, buffer, noise, logger and checkpointer for one run."""
+def build_checkpointer(cfg: DictConfig, run_dir: Path) -> Checkpointer:
+    return Checkpointer(run_dir, keep=cfg.checkpoint.keep, replay_buffer=cfg.checkpoint.replay_buffer)
+
+
+def build(cfg: DictConfig, run_dir: Path, resume_step: int | None = None) -> tuple[Components, LoopSettings]:
+    """Seed, then build envs, agent, buffer, noise, logger and checkpointer for one run.
+
+    ``resume_step``: the logs continue from that step instead of starting empty.
+    """
     device = resolve_device(cfg.device)
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
@@ -116,7 +123,8 @@ def build(cfg: DictConfig, run_dir: Path) -> tuple[Components, LoopSettings]:
     components = Components(
         envs=envs, eval_env=eval_env, agent=agent, buffer=buffer, noise=noise,
         warmup_rng=np.random.default_rng(cfg.seed + 4),
-        logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress), checkpointer=Checkpointer(run_dir),
+        logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress, resume_step),
+        checkpointer=build_checkpointer(cfg, run_dir),
     )
     settings = LoopSettings(
         seed=cfg.seed, total_steps=cfg.total_steps, learning_starts=cfg.learning_starts,

@@ -1,13 +1,39 @@
-"""Checkpoints: dicts of state_dicts, counters and the resolved config, written atomically, read weights-only."""
+"""Checkpoints: atomic save, validated weights-only load, the last K kept, and finding what to resume from.
+
+A checkpoint is a dict of state_dicts, counters, RNG states and the resolved config (never a pickled object).
+Layout of ``checkpoints/``: ``step_<N>.pt`` (the last ``keep`` of them), ``step_<N>.buffer.pt`` beside each (the
+replay buffer, unless ``checkpoint.replay_buffer=false``), ``last.pt`` (a hard link to the newest), ``best.pt``
+(the best evaluation so far) and, after a divergence, ``diverged.pt``.
+"""
 
 from __future__ import annotations
 
 import os
+import random
+import re
+import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+
+FORMAT = "rl_cli-checkpoint-1"
+_STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
+
+
+class CheckpointError(RuntimeError):
+    """No usable checkpoint: the message is one line naming the file(s)."""
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def save_atomic(state: dict[str, Any], path: Path) -> None:
@@ -24,23 +50,72 @@ def save_atomic(state: dict[str, Any], path: Path) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    _fsync_dir(path.parent)
+
+
+def _link_atomic(source: Path, link: Path) -> None:
+    """Point ``link`` at ``source``'s data (hard link, no copy), replacing it atomically."""
+    tmp = link.with_name(f".{link.name}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    os.link(source, tmp)
+    os.replace(tmp, link)
 
 
 def load(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Load a checkpoint without unpickling arbitrary objects (weights_only=True)."""
+    """Load without unpickling arbitrary objects: weights_only=True refuses anything that could run code."""
     return torch.load(Path(path), map_location=map_location, weights_only=True)
 
 
-class Checkpointer:
-    """Owns checkpoints/: last.pt (periodic and final) and best.pt (new best eval return)."""
+def _describe(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    first = text[0] if text else type(exc).__name__
+    if "Weights only load failed" in first or "Unsupported global" in str(exc):
+        return "refused: it holds a pickled object that weights-only loading does not allow"
+    return f"unreadable ({type(exc).__name__}: {first[:160]})"
 
-    def __init__(self, run_dir: Path):
+
+def load_validated(path: Path) -> dict[str, Any]:
+    """Load a checkpoint and check its format; raise CheckpointError with one line otherwise."""
+    try:
+        state = load(path)
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {path} is {_describe(exc)}") from exc
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path} is not an rl_cli checkpoint (no '{FORMAT}' format tag)")
+    return state
+
+
+def rng_state() -> dict[str, Any]:
+    """The global RNGs: python, numpy, torch."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    numpy_state = (kind, torch.from_numpy(keys.astype(np.int64)), pos, has_gauss, cached)
+    return {"python": random.getstate(), "numpy": numpy_state, "torch": torch.get_rng_state()}
+
+
+def restore_rng(state: dict[str, Any]) -> None:
+    random.setstate(_as_tuple(state["python"]))
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(state["torch"])
+
+
+def _as_tuple(value: Any) -> Any:
+    return tuple(_as_tuple(v) for v in value) if isinstance(value, list | tuple) else value
+
+
+@dataclass
+class Resumable:
+    path: Path
+    state: dict[str, Any]
+    buffer: dict[str, Any] | None
+
+
+class Checkpointer:
+    """Owns the checkpoints/ directory of one run."""
+
+    def __init__(self, run_dir: Path, keep: int = 2, replay_buffer: bool = True):
         self.dir = Path(run_dir) / "checkpoints"
+        self.keep, self.replay_buffer = keep, replay_buffer
 
     @property
     def last_path(self) -> Path:
@@ -50,8 +125,95 @@ class Checkpointer:
     def best_path(self) -> Path:
         return self.dir / "best.pt"
 
-    def save_last(self, state: dict[str, Any]) -> None:
-        save_atomic(state, self.last_path)
+    @staticmethod
+    def buffer_path(checkpoint: Path) -> Path:
+        return checkpoint.with_name(checkpoint.stem + ".buffer.pt")
+
+    def save(self, state: dict[str, Any], step: int, buffer_state: dict[str, Any] | None) -> Path:
+        """Write step_<step>.pt (its buffer file first), point last.pt at it, drop the oldest beyond ``keep``."""
+        path = self.dir / f"step_{step:010d}.pt"
+        with_buffer = buffer_state is not None and self.replay_buffer
+        if with_buffer:
+            save_atomic(buffer_state, self.buffer_path(path))
+        save_atomic({**state, "format": FORMAT, "has_buffer": with_buffer,
+                     "buffer_file": self.buffer_path(path).name if with_buffer else None}, path)
+        _link_atomic(path, self.last_path)
+        for old in self.history()[self.keep:]:
+            old.unlink(missing_ok=True)
+            self.buffer_path(old).unlink(missing_ok=True)
+        return path
 
     def save_best(self, state: dict[str, Any]) -> None:
-        save_atomic(state, self.best_path)
+        save_atomic({**state, "format": FORMAT, "has_buffer": False}, self.best_path)
+
+    def save_diverged(self, state: dict[str, Any]) -> Path:
+        path = self.dir / "diverged.pt"
+        save_atomic({**state, "format": FORMAT, "has_buffer": False}, path)
+        return path
+
+    def history(self) -> list[Path]:
+        """step_<N>.pt files, newest first."""
+        if not self.dir.is_dir():
+            return []
+        found = [(int(m.group(1)), p) for p in self.dir.iterdir() if (m := _STEP_FILE.match(p.name))]
+        return [p for _, p in sorted(found, reverse=True)]
+
+    def latest_valid(self) -> Resumable | None:
+        """Newest checkpoint (and buffer) that loads; warns about each broken newer one. None if there are none."""
+        candidates = self.history()
+        if not candidates:
+            return None
+        problems = []
+        for path in candidates:
+            try:
+                return self.open(path)
+            except CheckpointError as exc:
+                problems.append(str(exc))
+                print(f"warning: {exc}; trying an older checkpoint", file=sys.stderr)
+        raise CheckpointError(f"no valid checkpoint in {self.dir}: " + "; ".join(problems))
+
+    def open(self, path: Path) -> Resumable:
+        state = load_validated(path)
+        buffer = None
+        if state.get("has_buffer"):
+            buffer_file = Path(path).parent / state["buffer_file"]
+            try:
+                buffer = load(buffer_file)
+            except Exception as exc:
+                raise CheckpointError(f"replay buffer {buffer_file} is {_describe(exc)}") from exc
+        return Resumable(path, state, buffer)
+
+
+def _copy_logs(source_run: Path, run_dir: Path) -> None:
+    """Continuing another run's checkpoint in a new run dir: bring its CSV logs and TensorBoard events along."""
+    import shutil
+
+    if source_run.resolve() == run_dir.resolve():
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("train.csv", "eval.csv"):
+        if (source_run / name).exists():
+            shutil.copyfile(source_run / name, run_dir / name)
+    if (source_run / "tb").is_dir():
+        shutil.copytree(source_run / "tb", run_dir / "tb", dirs_exist_ok=True)
+
+
+def resolve_resume(resume: str | None, run_dir: Path, checkpointer: Checkpointer) -> Resumable | None:
+    """resume=null: fresh; auto: newest valid checkpoint in run_dir or fresh; a run dir or a .pt file: that one."""
+    if resume is None:
+        return None
+    if resume == "auto":
+        return checkpointer.latest_valid()
+    target = Path(resume).expanduser()
+    if not target.exists():
+        raise CheckpointError(f"resume={resume}: no such file or directory (give auto, a run directory or a .pt file)")
+    if target.is_dir():
+        found = Checkpointer(target, checkpointer.keep).latest_valid()
+        if found is None:
+            raise CheckpointError(f"resume={resume}: no checkpoints/step_*.pt in that directory")
+        source_run = target
+    else:
+        found = checkpointer.open(target)
+        source_run = target.parent.parent
+    _copy_logs(source_run, run_dir)
+    return found

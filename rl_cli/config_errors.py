@@ -7,6 +7,7 @@ import dataclasses
 from hydra.errors import HydraException
 from omegaconf.errors import OmegaConfBaseException
 
+from rl_cli.checkpoint import CheckpointError
 from rl_cli.schema import ConfigError
 
 
@@ -51,7 +52,7 @@ def _composition_message(text: str) -> str:
 def format_config_error(exc: BaseException) -> str:
     chain = _chain(exc)
     for e in chain:
-        if isinstance(e, ConfigError):
+        if isinstance(e, ConfigError | CheckpointError):
             return str(e)
     for e in chain:
         key = getattr(e, "full_key", None)

@@ -12,6 +12,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from rl_cli.schema import ConfigError
@@ -50,3 +51,75 @@ def make_vector_env(env_id: str, num_envs: int, kwargs: Mapping[str, Any] | None
     """num_envs copies stepped in lockstep in this process."""
     factory = partial(make_env, env_id, dict(kwargs or {}), max_episode_steps)
     return SyncVectorEnv([factory] * num_envs, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+_PLAIN = (bool, int, float, str, type(None))
+
+
+def _wrappers(env: gym.Env) -> list[gym.Env]:
+    chain = [env]
+    while hasattr(chain[-1], "env"):
+        chain.append(chain[-1].env)
+    return chain
+
+
+def env_snapshot(env: gym.Env) -> dict[str, Any]:
+    """Everything a fresh env of the same id needs to continue this one bit for bit.
+
+    The unwrapped env's RNG, the wrappers' counters (TimeLimit's elapsed steps), every numpy-array and plain
+    attribute of the unwrapped env (classic control keeps its state there), and for MuJoCo every array field of
+    MjData plus its time (measured exact on Hopper/Walker2d/Ant/Humanoid v5). Plain arrays and numbers only, so it
+    fits a weights-only checkpoint.
+    """
+    base = env.unwrapped
+    attrs: dict[str, Any] = {}
+    for name, value in vars(base).items():
+        if name.startswith("_np_random"):
+            continue
+        if isinstance(value, np.ndarray):
+            attrs[name] = torch.from_numpy(value.copy())
+        elif isinstance(value, np.generic):
+            attrs[name] = value.item()
+        elif isinstance(value, _PLAIN):
+            attrs[name] = value
+    snap: dict[str, Any] = {
+        "np_random": base.np_random.bit_generator.state,
+        "elapsed_steps": [getattr(w, "_elapsed_steps", None) for w in _wrappers(env)],
+        "attrs": attrs,
+    }
+    data = getattr(base, "data", None)
+    if data is not None and type(data).__name__ == "MjData":
+        snap["mjdata"] = {name: torch.from_numpy(getattr(data, name).copy()) for name in dir(data)
+                          if not name.startswith("_") and isinstance(getattr(data, name, None), np.ndarray)}
+        snap["mjtime"] = float(data.time)
+    return snap
+
+
+def restore_env(env: gym.Env, snap: dict[str, Any]) -> None:
+    """Inverse of env_snapshot on a fresh, already reset env of the same id."""
+    base = env.unwrapped
+    base.np_random.bit_generator.state = snap["np_random"]
+    for wrapper, steps in zip(_wrappers(env), snap["elapsed_steps"], strict=True):
+        if steps is not None:
+            wrapper._elapsed_steps = steps
+    for name, value in snap["attrs"].items():
+        setattr(base, name, value.numpy().copy() if isinstance(value, torch.Tensor) else value)
+    if "mjdata" in snap:
+        data = base.data
+        for name, value in snap["mjdata"].items():
+            field = getattr(data, name)
+            if field.shape == value.shape:  # constraint arrays (efc_*, contact) are resized and rebuilt per step
+                field[...] = value.numpy()
+        data.time = snap["mjtime"]
+
+
+def vector_env_snapshot(envs: SyncVectorEnv) -> list[dict[str, Any]]:
+    """Same-step autoreset keeps no pending reset between steps, so the sub-envs' snapshots are the whole state."""
+    return [env_snapshot(env) for env in envs.envs]
+
+
+def restore_vector_env(envs: SyncVectorEnv, snaps: list[dict[str, Any]]) -> None:
+    if len(snaps) != len(envs.envs):
+        raise ValueError(f"checkpoint holds {len(snaps)} envs, this run has {len(envs.envs)}")
+    for env, snap in zip(envs.envs, snaps, strict=True):
+        restore_env(env, snap)

@@ -38,11 +38,22 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def _truncate_after(path: Path, step: int) -> None:
+    """Keep the header and the rows up to ``step``: a resumed run rewrites what came after its checkpoint."""
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = lines[:1] + [line for line in lines[1:] if line.strip() and int(line.split(",", 1)[0]) <= step]
+    path.write_text("".join(kept))
+
+
 class CsvLog:
     """Append-only CSV with a fixed header; flushed after every row so a crash loses nothing written."""
 
-    def __init__(self, path: Path, fields: tuple[str, ...]):
+    def __init__(self, path: Path, fields: tuple[str, ...], resume_step: int | None = None):
         self.fields = fields
+        if resume_step is not None:
+            _truncate_after(path, resume_step)
         new = not path.exists() or path.stat().st_size == 0
         self.file: TextIO = open(path, "a", newline="")  # noqa: SIM115 (open for the whole run)
         self.writer = csv.writer(self.file, lineterminator="\n")
@@ -98,12 +109,15 @@ class Progress:
 
 
 class RunLogger:
-    def __init__(self, run_dir: Path, total_steps: int, progress: bool = True):
+    """All of a run's logs. With ``resume_step`` it continues them: rows and events after that step are dropped."""
+
+    def __init__(self, run_dir: Path, total_steps: int, progress: bool = True, resume_step: int | None = None):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.tb = SummaryWriter(log_dir=str(self.run_dir / "tb"))
-        self.train_csv = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS)
-        self.eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS)
+        purge = None if resume_step is None else resume_step + 1
+        self.tb = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=purge)
+        self.train_csv = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS, resume_step)
+        self.eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS, resume_step)
         self.progress = Progress(total_steps, progress)
         self.last_eval: float | None = None
         self.last_sps: float | None = None
@@ -127,6 +141,11 @@ class RunLogger:
 
     def log_progress(self, step: int) -> None:
         self.progress.update(step, self.last_sps, self.last_eval)
+
+    def flush(self) -> None:
+        self.tb.flush()
+        self.train_csv.file.flush()
+        self.eval_csv.file.flush()
 
     def close(self) -> None:
         self.progress.close()

@@ -1,12 +1,15 @@
 """The training loop: warm-up, act, step, store, update, log, evaluate, checkpoint. It builds nothing.
 
 Step counters count env transitions summed over the vectorised envs. Reading order follows what happens per step.
+Everything the future depends on is either in the components (each with a state_dict) or in ``LoopState``, so a
+checkpoint taken between two steps resumes into exactly the run that would have happened.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -14,7 +17,14 @@ import torch
 from torch import Tensor
 
 from rl_cli.build import Components, LoopSettings
+from rl_cli.checkpoint import Resumable, restore_rng, rng_state
+from rl_cli.envs import restore_vector_env, vector_env_snapshot
 from rl_cli.evaluation import run_episodes
+from rl_cli.signals import GracefulStop, StopRequested
+
+
+class Diverged(RuntimeError):
+    """A loss or parameter became non-finite; the message is one line."""
 
 
 def crossed(previous: int, current: int, every: int) -> bool:
@@ -39,6 +49,12 @@ class MetricAverager:
         self.sums.clear()
         self.counts.clear()
         return means
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"sums": dict(self.sums), "counts": dict(self.counts)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.sums, self.counts = dict(state["sums"]), dict(state["counts"])
 
 
 class EpisodeTracker:
@@ -70,6 +86,45 @@ class EpisodeTracker:
         self.finished_lengths.clear()
         return row
 
+    def state_dict(self) -> dict[str, Any]:
+        return {"returns": torch.from_numpy(self.returns.copy()), "lengths": torch.from_numpy(self.lengths.copy()),
+                "finished_returns": list(self.finished_returns), "finished_lengths": list(self.finished_lengths),
+                "episodes": self.episodes}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.returns, self.lengths = state["returns"].numpy().copy(), state["lengths"].numpy().copy()
+        self.finished_returns = list(state["finished_returns"])
+        self.finished_lengths = list(state["finished_lengths"])
+        self.episodes = int(state["episodes"])
+
+
+@dataclass
+class LoopState:
+    """The loop's own counters and the observation it acts on next."""
+
+    obs: np.ndarray
+    episodes: EpisodeTracker
+    averager: MetricAverager = field(default_factory=MetricAverager)
+    step: int = 0
+    update_credit: float = 0.0
+    best_return: float = -math.inf
+    last_eval_step: int = -1
+    final_return: float = math.nan
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"obs": torch.from_numpy(np.array(self.obs)), "episodes": self.episodes.state_dict(),
+                "averager": self.averager.state_dict(), "step": self.step, "update_credit": self.update_credit,
+                "best_return": self.best_return, "last_eval_step": self.last_eval_step,
+                "final_return": self.final_return}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.obs = state["obs"].numpy().copy()
+        self.episodes.load_state_dict(state["episodes"])
+        self.averager.load_state_dict(state["averager"])
+        self.step, self.update_credit = int(state["step"]), float(state["update_credit"])
+        self.best_return, self.last_eval_step = float(state["best_return"]), int(state["last_eval_step"])
+        self.final_return = float(state["final_return"])
+
 
 def collect_action(c: Components, s: LoopSettings, obs: np.ndarray, step: int) -> np.ndarray:
     """Uniform random actions during warm-up, then mu(s) + noise clipped to [-1, 1]."""
@@ -81,71 +136,109 @@ def collect_action(c: Components, s: LoopSettings, obs: np.ndarray, step: int) -
     return np.clip(action + c.noise.sample(step), -1.0, 1.0).astype(np.float32)
 
 
-def checkpoint_state(c: Components, s: LoopSettings, counters: dict[str, Any]) -> dict[str, Any]:
-    return {"agent": c.agent.state_dict(), "noise": c.noise.state_dict(), "counters": dict(counters),
-            "config": s.config}
+def checkpoint_state(c: Components, s: LoopSettings, state: LoopState) -> dict[str, Any]:
+    """Everything the rest of the run depends on, apart from the replay buffer (its own file)."""
+    return {"agent": c.agent.state_dict(), "noise": c.noise.state_dict(), "loop": state.state_dict(),
+            "warmup_rng": c.warmup_rng.bit_generator.state, "envs": vector_env_snapshot(c.envs),
+            "rng": rng_state(), "config": s.config,
+            "counters": {"step": state.step, "updates": c.agent.updates, "episodes": state.episodes.episodes,
+                         "best_return": state.best_return}}
 
 
-def train_loop(c: Components, s: LoopSettings) -> float:
+def restore(c: Components, state: LoopState, resumable: Resumable) -> None:
+    ckpt = resumable.state
+    c.agent.load_state_dict(ckpt["agent"])
+    c.noise.load_state_dict(ckpt["noise"])
+    c.warmup_rng.bit_generator.state = ckpt["warmup_rng"]
+    restore_vector_env(c.envs, ckpt["envs"])
+    restore_rng(ckpt["rng"])
+    state.load_state_dict(ckpt["loop"])
+    if resumable.buffer is not None:
+        c.buffer.load_state_dict(resumable.buffer)
+
+
+def _all_finite(c: Components) -> bool:
+    params = [p for m in (c.agent.actor, c.agent.critic) for p in m.parameters()]
+    norms = torch._foreach_norm(params)
+    return bool(torch.isfinite(torch.stack(norms)).all())
+
+
+def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
+               stop: GracefulStop | None = None) -> float:
     """Run to s.total_steps env steps and return the final deterministic eval return mean."""
     num_envs = c.envs.num_envs
     obs, _ = c.envs.reset(seed=s.seed)
-    c.agent.obs_normalizer.update(torch.as_tensor(obs))
-    episodes = EpisodeTracker(num_envs)
-    averager = MetricAverager()
-    step, update_credit = 0, 0.0
-    best_return, last_eval_step, final_return = -math.inf, -1, math.nan
+    state = LoopState(obs=obs, episodes=EpisodeTracker(num_envs))
+    if resume is not None:
+        restore(c, state, resume)
+    else:
+        c.agent.obs_normalizer.update(torch.as_tensor(obs))
     started = log_clock = time.perf_counter()
-    log_step, paused = 0, 0.0
+    log_step, paused = state.step, 0.0
 
-    def counters() -> dict[str, Any]:
-        return {"step": step, "updates": c.agent.updates, "episodes": episodes.episodes,
-                "best_return": best_return}
+    def save_checkpoint() -> str:
+        if not _all_finite(c):
+            diverge("non-finite network parameters")
+        return str(c.checkpointer.save(checkpoint_state(c, s, state), state.step, c.buffer.state_dict()))
 
-    def evaluate() -> float:
-        nonlocal best_return, last_eval_step, paused
+    def diverge(what: str) -> None:
+        path = c.checkpointer.save_diverged(checkpoint_state(c, s, state))
+        raise Diverged(f"training diverged at step {state.step}: {what}; state saved to {path}")
+
+    def evaluate() -> None:
+        nonlocal paused
         eval_started = time.perf_counter()
         result = run_episodes(c.agent, c.eval_env, s.eval_episodes, s.eval_seed)
-        c.logger.log_eval(result.row(step, episodes.episodes))
-        last_eval_step = step
-        if result.return_mean > best_return:
-            best_return = result.return_mean
-            c.checkpointer.save_best(checkpoint_state(c, s, counters()))
+        c.logger.log_eval(result.row(state.step, state.episodes.episodes))
+        state.last_eval_step, state.final_return = state.step, result.return_mean
+        if result.return_mean > state.best_return:
+            state.best_return = result.return_mean
+            c.checkpointer.save_best(checkpoint_state(c, s, state))
         paused += time.perf_counter() - eval_started
-        return result.return_mean
 
-    while step < s.total_steps:
-        action = collect_action(c, s, obs, step)
+    while state.step < s.total_steps:
+        action = collect_action(c, s, state.obs, state.step)
         next_obs, reward, terminated, truncated, info = c.envs.step(action)
         ended = np.logical_or(terminated, truncated)
-        c.buffer.add(obs, action, reward, terminated, ended, info.get("final_obs"))
+        c.buffer.add(state.obs, action, reward, terminated, ended, info.get("final_obs"))
         c.agent.obs_normalizer.update(torch.as_tensor(next_obs))
-        episodes.step(reward, ended)
+        state.episodes.step(reward, ended)
         if ended.any():
             c.noise.reset(ended)
-        obs = next_obs
-        previous, step = step, step + num_envs
+        state.obs = next_obs
+        previous = state.step
+        state.step += num_envs
 
-        if step > s.learning_starts:
-            update_credit += s.utd * num_envs
-            while update_credit >= 1.0:
-                averager.add(c.agent.update(c.buffer.sample(s.batch_size)))
-                update_credit -= 1.0
+        if state.step > s.learning_starts:
+            state.update_credit += s.utd * num_envs
+            while state.update_credit >= 1.0:
+                state.averager.add(c.agent.update(c.buffer.sample(s.batch_size)))
+                state.update_credit -= 1.0
 
-        if crossed(previous, step, s.log_every):
+        if crossed(previous, state.step, s.log_every):
             now = time.perf_counter()
-            sps = (step - log_step) / max(now - log_clock - paused, 1e-9)
-            c.logger.log_train({"step": step, "updates": c.agent.updates, "episodes": episodes.episodes,
-                                **episodes.pop(), **averager.pop(), "sigma": c.noise.sigma(step),
-                                "sps": sps, "time_s": now - started})
-            log_clock, log_step, paused = now, step, 0.0
-        if crossed(previous, step, s.eval_every):
-            final_return = evaluate()
-        if crossed(previous, step, s.checkpoint_every):
-            c.checkpointer.save_last(checkpoint_state(c, s, counters()))
-        c.logger.log_progress(step)
+            metrics = state.averager.pop()
+            if not all(math.isfinite(v) for v in metrics.values()):
+                diverge("non-finite " + ", ".join(k for k, v in metrics.items() if not math.isfinite(v)))
+            sps = (state.step - log_step) / max(now - log_clock - paused, 1e-9)
+            c.logger.log_train({"step": state.step, "updates": c.agent.updates,
+                                "episodes": state.episodes.episodes, **state.episodes.pop(), **metrics,
+                                "sigma": c.noise.sigma(state.step), "sps": sps, "time_s": now - started})
+            log_clock, log_step, paused = now, state.step, 0.0
+        if crossed(previous, state.step, s.eval_every):
+            evaluate()
+        if crossed(previous, state.step, s.checkpoint_every):
+            save_checkpoint()
+        c.logger.log_progress(state.step)
+        if stop is not None and stop.requested:
+            path = save_checkpoint()
+            c.logger.flush()
+            handler = stop.chained_handler()
+            if handler is not None:
+                handler(stop.signum, None)  # e.g. submitit: requeue this job, then exit
+            raise StopRequested(stop.signum, state.step, path)
 
-    if last_eval_step != step:
-        final_return = evaluate()
-    c.checkpointer.save_last(checkpoint_state(c, s, counters()))
-    return final_return
+    if state.last_eval_step != state.step:
+        evaluate()
+    save_checkpoint()
+    return state.final_return

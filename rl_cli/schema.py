@@ -105,6 +105,8 @@ class EvalConfig:
 @dataclass
 class CheckpointConfig:
     every: int = 50_000
+    keep: int = 2
+    replay_buffer: bool = True
 
 
 @dataclass
@@ -184,6 +186,7 @@ def validate(cfg: DictConfig) -> None:
     _require(cfg.learning_starts >= 0, "learning_starts", ">= 0", cfg.learning_starts)
     _require(cfg.learning_starts >= algo.batch_size, "learning_starts",
              f">= algo.batch_size ({algo.batch_size}) so the first batch is full", cfg.learning_starts)
+    _require(cfg.checkpoint.keep >= 1, "checkpoint.keep", "an integer >= 1", cfg.checkpoint.keep)
     _require(cfg.eval.seed_offset >= 0, "eval.seed_offset", ">= 0", cfg.eval.seed_offset)
     if cfg.threads is not None:
         _require(cfg.threads >= 1, "threads", "an integer >= 1 or null (torch's default)", cfg.threads)
@@ -203,3 +206,27 @@ def validate(cfg: DictConfig) -> None:
     if cfg.env.max_episode_steps is not None:
         _require(cfg.env.max_episode_steps >= 1, "env.max_episode_steps", ">= 1 or null",
                  cfg.env.max_episode_steps)
+
+
+# Keys that must match between a checkpoint and the run that resumes it; the rest (total_steps, eval, log,
+# checkpoint, device, threads, compile, resume) may change.
+RESUME_MUST_MATCH = ("seed", "algo", "network", "env", "noise", "learning_starts")
+
+
+def _flatten(prefix: str, value: Any) -> dict[str, Any]:
+    if isinstance(value, dict):
+        out: dict[str, Any] = {}
+        for key, sub in value.items():
+            out.update(_flatten(f"{prefix}.{key}" if prefix else str(key), sub))
+        return out
+    return {prefix: value}
+
+
+def check_resume_compatible(saved: dict[str, Any], current: dict[str, Any]) -> None:
+    """Raise ConfigError naming the first key where the checkpoint's config and this run's config differ."""
+    for section in RESUME_MUST_MATCH:
+        old, new = _flatten(section, saved.get(section)), _flatten(section, current.get(section))
+        for key in sorted(old.keys() | new.keys()):
+            if old.get(key) != new.get(key):
+                raise ConfigError(f"resume: the checkpoint was made with {key}={old.get(key)!r} but this run has "
+                                  f"{key}={new.get(key)!r}; they must match to continue the run")

@@ -9,13 +9,15 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
-from rl_cli.build import build
+from rl_cli.build import build, build_checkpointer
+from rl_cli.checkpoint import CheckpointError, resolve_resume
 from rl_cli.config_errors import format_config_error, is_config_error
-from rl_cli.loop import train_loop
+from rl_cli.loop import Diverged, train_loop
 from rl_cli.paths import CONF_DIR
-from rl_cli.schema import register_schemas, validate
+from rl_cli.schema import check_resume_compatible, register_schemas, validate
+from rl_cli.signals import GracefulStop, StopRequested
 
 register_schemas()
 
@@ -25,10 +27,23 @@ def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
     validate(cfg)
     run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
     print(f"run directory: {run_dir}", flush=True)
-    components, settings = build(cfg, run_dir)
+    resumable = resolve_resume(cfg.resume, run_dir, build_checkpointer(cfg, run_dir))
+    if resumable is not None:
+        check_resume_compatible(resumable.state["config"], OmegaConf.to_container(cfg, resolve=True,
+                                                                                  enum_to_str=True))
+        print(f"resuming from {resumable.path} at step {resumable.state['counters']['step']}", flush=True)
+        if resumable.buffer is None:
+            print("warning: that checkpoint holds no replay buffer: the resumed run starts with an empty one "
+                  "and is not the run that would have happened", file=sys.stderr)
+    if not cfg.checkpoint.replay_buffer:
+        print("warning: checkpoint.replay_buffer=false: a resume from these checkpoints will be inexact",
+              file=sys.stderr)
+    components, settings = build(cfg, run_dir, None if resumable is None else resumable.state["loop"]["step"])
+    stop = GracefulStop().install()
     try:
-        final_return = train_loop(components, settings)
+        final_return = train_loop(components, settings, resumable, stop)
     finally:
+        stop.uninstall()
         components.close()
     print(f"TensorBoard logs: {run_dir / 'tb'}  (view: tensorboard --logdir {run_dir / 'tb'})")
     print(f"CSV logs: {run_dir / 'train.csv'}, {run_dir / 'eval.csv'}")
@@ -40,12 +55,23 @@ def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
 _SHOW_FULL_ERRORS = os.environ.get("HYDRA_FULL_ERROR") == "1"
 
 
-def _exit_on_config_error(exc: BaseException) -> None:
-    """Config mistakes become one line on stderr and exit code 2; HYDRA_FULL_ERROR=1 keeps the traceback."""
-    if _SHOW_FULL_ERRORS or not is_config_error(exc):
+def _exit_for(exc: BaseException) -> None:
+    """Expected failures become one line on stderr and an exit code; HYDRA_FULL_ERROR=1 keeps the traceback.
+
+    2: bad config or checkpoint, 3: training diverged, 128 + signal: stopped by a signal after a checkpoint.
+    """
+    if isinstance(exc, StopRequested):
+        print(str(exc), file=sys.stderr, flush=True)
+        sys.exit(128 + exc.signum)
+    if _SHOW_FULL_ERRORS:
         raise exc
-    print(f"error: {format_config_error(exc)}", file=sys.stderr)
-    sys.exit(2)
+    if isinstance(exc, Diverged):
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(3)
+    if isinstance(exc, CheckpointError) or is_config_error(exc):
+        print(f"error: {format_config_error(exc)}", file=sys.stderr)
+        sys.exit(2)
+    raise exc
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="train")
@@ -53,7 +79,7 @@ def hydra_main(cfg: DictConfig) -> float:
     try:
         return train(cfg)
     except Exception as exc:  # exits before Hydra adds its own multi-line report
-        _exit_on_config_error(exc)
+        _exit_for(exc)
         raise
 
 
@@ -63,7 +89,7 @@ def cli() -> None:
     try:
         hydra_main()
     except Exception as exc:
-        _exit_on_config_error(exc)
+        _exit_for(exc)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,59 @@
+"""Graceful stop on SIGTERM / SIGINT (and a preemption signal another library handles, e.g. submitit's USR2).
+
+The first signal only sets a flag; the loop then writes a checkpoint, flushes its logs and stops. A second Ctrl-C
+stops at once. A handler that was installed before ours (submitit's requeue) is called after the checkpoint, so
+the two chain instead of replacing each other.
+"""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Callable
+from types import FrameType
+from typing import Any
+
+
+class StopRequested(Exception):
+    """Raised by the loop after its checkpoint, so the entry point can exit with 128 + signal number."""
+
+    def __init__(self, signum: int, step: int, checkpoint: str):
+        super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint: {checkpoint}")
+        self.signum, self.step, self.checkpoint = signum, step, checkpoint
+
+
+class GracefulStop:
+    WATCHED = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.previous: dict[int, Any] = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.signum == signal.SIGINT and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # second Ctrl-C: stop now
+        self.signum = signum
+
+    def install(self) -> GracefulStop:
+        for signum in self.WATCHED:
+            previous = signal.getsignal(signum)
+            if signum == signal.SIGUSR2 and not callable(previous):
+                continue  # only take part in preemption when someone (submitit) handles it
+            self.previous[signum] = previous
+            signal.signal(signum, self._handle)
+        return self
+
+    def uninstall(self) -> None:
+        for signum, previous in self.previous.items():
+            signal.signal(signum, previous)
+        self.previous.clear()
+
+    def chained_handler(self) -> Callable[[int, FrameType | None], Any] | None:
+        """The handler that was there before ours for the received signal, if it is a Python callable."""
+        previous = self.previous.get(self.signum) if self.signum is not None else None
+        if callable(previous) and previous not in (signal.default_int_handler,):
+            return previous
+        return None
