@@ -42,7 +42,12 @@ class ReplayBuffer:
         self.pending = np.full(num_envs, -1, dtype=np.int64)  # per env: row still waiting for its s_{t+1}
         self.pos = 0  # next row to write
         self.size = 0  # rows written so far, capped at capacity
+        self.transitions = 0  # sampleable rows
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    def __len__(self) -> int:
+        """Number of complete (sampleable) transitions."""
+        return self.transitions
 
     def nbytes(self) -> int:
         """Bytes held by the preallocated storage."""
@@ -53,6 +58,7 @@ class ReplayBuffer:
         rows = (self.pos + torch.arange(n, device=self.device)) % self.capacity
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.capacity, self.size + n)
+        self.transitions -= int(self.sampleable[rows].sum())
         self.sampleable[rows] = False
         self.next_row[rows] = -1
         return rows
@@ -85,10 +91,11 @@ class ReplayBuffer:
         rows_t = torch.as_tensor(rows, device=self.device)
         self.next_row[rows_t] = torch.as_tensor(successors, device=self.device)
         self.sampleable[rows_t] = True
+        self.transitions += len(rows)
 
     def sample(self, batch_size: int) -> Batch:
         """Uniform sample (with replacement) of stored transitions."""
-        if self.size == 0 or not bool(self.sampleable[: self.size].any()):
+        if self.transitions == 0:
             raise RuntimeError("replay buffer holds no complete transition yet")
         chosen: list[Tensor] = []
         missing = batch_size
@@ -107,7 +114,7 @@ class ReplayBuffer:
         """The filled rows only (views, no copy), the write position and the sampling generator."""
         state: dict[str, Any] = {name: getattr(self, name)[: self.size] for name in self._STORED}
         return {**state, "capacity": self.capacity, "pending": torch.as_tensor(self.pending), "pos": self.pos,
-                "size": self.size, "generator": self.generator.get_state()}
+                "size": self.size, "transitions": self.transitions, "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if int(state["capacity"]) != self.capacity or state["obs"].shape[1:] != self.obs.shape[1:]:
@@ -117,5 +124,5 @@ class ReplayBuffer:
         for name in self._STORED:
             getattr(self, name)[:size].copy_(state[name])
         self.pending = state["pending"].numpy().astype(np.int64)
-        self.pos, self.size = int(state["pos"]), int(state["size"])
+        self.pos, self.size, self.transitions = int(state["pos"]), int(state["size"]), int(state["transitions"])
         self.generator.set_state(state["generator"])

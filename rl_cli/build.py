@@ -18,11 +18,11 @@ from rl_cli.agent import TD3Agent
 from rl_cli.buffer import ReplayBuffer
 from rl_cli.checkpoint import Checkpointer
 from rl_cli.envs import make_env, make_vector_env
+from rl_cli.errors import ConfigError
 from rl_cli.logger import RunLogger
 from rl_cli.networks import Actor, CriticEnsemble
 from rl_cli.noise import ExplorationNoise
 from rl_cli.normalizer import ObsNormalizer
-from rl_cli.schema import ConfigError
 
 ALLOWED_TARGET_PREFIX = "rl_cli."
 

@@ -20,12 +20,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from rl_cli.errors import CheckpointError
+
 FORMAT = "rl_cli-checkpoint-1"
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
-
-
-class CheckpointError(RuntimeError):
-    """No usable checkpoint: the message is one line naming the file(s)."""
 
 
 def _fsync_dir(directory: Path) -> None:

@@ -7,8 +7,7 @@ import dataclasses
 from hydra.errors import HydraException
 from omegaconf.errors import OmegaConfBaseException
 
-from rl_cli.checkpoint import CheckpointError
-from rl_cli.schema import ConfigError
+from rl_cli.errors import CheckpointError, ConfigError
 
 
 def _chain(exc: BaseException) -> list[BaseException]:

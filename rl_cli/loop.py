@@ -19,12 +19,9 @@ from torch import Tensor
 from rl_cli.build import Components, LoopSettings
 from rl_cli.checkpoint import Resumable, restore_rng, rng_state
 from rl_cli.envs import restore_vector_env, vector_env_snapshot
+from rl_cli.errors import Diverged
 from rl_cli.evaluation import run_episodes
 from rl_cli.signals import GracefulStop, StopRequested
-
-
-class Diverged(RuntimeError):
-    """A loss or parameter became non-finite; the message is one line."""
 
 
 def crossed(previous: int, current: int, every: int) -> bool:
@@ -209,7 +206,7 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
         previous = state.step
         state.step += num_envs
 
-        if state.step > s.learning_starts:
+        if state.step > s.learning_starts and len(c.buffer) >= s.batch_size:
             state.update_credit += s.utd * num_envs
             while state.update_credit >= 1.0:
                 state.averager.add(c.agent.update(c.buffer.sample(s.batch_size)))

@@ -14,9 +14,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
-
-class ConfigError(ValueError):
-    """A config value is out of range or inconsistent; the message is one line naming the key."""
+from rl_cli.errors import ConfigError
 
 
 class Activation(str, Enum):

@@ -11,10 +11,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from rl_cli.build import build, build_checkpointer
-from rl_cli.checkpoint import CheckpointError, resolve_resume
 from rl_cli.config_errors import format_config_error, is_config_error
-from rl_cli.loop import Diverged, train_loop
+from rl_cli.errors import CheckpointError, Diverged
 from rl_cli.paths import CONF_DIR
 from rl_cli.schema import check_resume_compatible, register_schemas, validate
 from rl_cli.signals import GracefulStop, StopRequested
@@ -24,6 +22,11 @@ register_schemas()
 
 def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
     """Train one run into run_dir (Hydra's output dir by default) and return its final eval return mean."""
+    # torch, gymnasium and TensorBoard load here, after the config is known to be good
+    from rl_cli.build import build, build_checkpointer
+    from rl_cli.checkpoint import resolve_resume
+    from rl_cli.loop import train_loop
+
     validate(cfg)
     run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
     print(f"run directory: {run_dir}", flush=True)

@@ -31,8 +31,8 @@ def compose_cfg(overrides: Sequence[str] = ()) -> DictConfig:
 
 def run_cli(args: Sequence[str], cwd: Path, env: dict[str, str] | None = None,
             exe: Path = RL_TRAIN, timeout: float = 600) -> subprocess.CompletedProcess:
-    full_env = {**os.environ, **(env or {})}
-    full_env.pop("HYDRA_FULL_ERROR", None)
+    base = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    full_env = {**base, **(env or {})}
     return subprocess.run([str(exe), *args], cwd=cwd, env=full_env, capture_output=True, text=True,
                           timeout=timeout)
 

@@ -95,6 +95,7 @@ def test_sampling_is_uniform_over_stored_transitions():
     buffer = ReplayBuffer(200, OBS, 2, num_envs=2, seed=3)
     fill(buffer, 60, {0: 4, 1: 6})
     stored = int(buffer.sampleable.sum())
+    assert len(buffer) == stored
     batch = buffer.sample(stored * 400)
     _, counts = np.unique(batch.obs.numpy(), axis=0, return_counts=True)
     assert len(counts) == stored

@@ -10,7 +10,7 @@ from rl_cli.noise import GaussianNoise, NoNoise, OrnsteinUhlenbeckNoise
 from rl_cli.paths import CONF_DIR
 from rl_cli.schema import ConfigError, validate
 
-from .conftest import TINY, compose_cfg, run_cli
+from .conftest import TINY, compose_cfg
 
 GROUPS = {group: sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
           for group in ("algo", "noise", "network", "env", "experiment")}
@@ -100,23 +100,3 @@ def test_value_checks_name_the_key(override, key):
         validate(cfg)
     message = str(info.value)
     assert key in message and "\n" not in message
-
-
-@pytest.mark.parametrize("args,needle", [
-    (["algo=sac"], "algo/sac"),
-    (["noise=pink"], "noise/pink"),
-    (["algo.tauu=0.1"], "tauu"),
-    (["algo.tau=abc"], "algo.tau"),
-    (["algo.batch_size=1.5"], "algo.batch_size"),
-    (["network.activation=swish"], "network.activation"),
-    (["algo.tau=2.0"], "algo.tau"),
-    (["env.id=NoSuchEnv-v9"], "NoSuchEnv-v9"),
-    (["env.id=CartPole-v1"], "Discrete"),
-])
-def test_cli_rejects_bad_input_with_one_line(args, needle, tmp_path):
-    result = run_cli([*TINY, *args, f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path)
-    assert result.returncode != 0
-    lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1, result.stderr
-    assert needle in lines[0] and lines[0].startswith("error: ")
-    assert not (tmp_path / "run" / "checkpoints").exists()

@@ -1,0 +1,15 @@
+"""The expected failures rl-train reports as one line (no heavy imports, so config errors answer fast)."""
+
+from __future__ import annotations
+
+
+class ConfigError(ValueError):
+    """A config value is out of range or inconsistent; the message is one line naming the key."""
+
+
+class CheckpointError(RuntimeError):
+    """No usable checkpoint: the message is one line naming the file(s)."""
+
+
+class Diverged(RuntimeError):
+    """A loss or parameter became non-finite; the message is one line."""

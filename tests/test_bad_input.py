@@ -1,0 +1,65 @@
+"""Bad input through the real CLI: a non-zero exit, one line naming the key or file and what is allowed, no
+traceback (unless HYDRA_FULL_ERROR=1), and nothing half-written."""
+
+from __future__ import annotations
+
+import pytest
+
+from .conftest import REPO, TINY, run_cli
+
+CASES = [
+    # (overrides, text the one line must contain)
+    (["algo=sac"], "Available options in 'algo': ddpg, td3"),
+    (["noise=pink"], "noise/pink"),
+    (["env=atari"], "env/atari"),
+    (["algo.tauu=0.1"], "algo.tauu"),
+    (["algo.tau=abc"], "algo.tau"),
+    (["algo.batch_size=1.5"], "algo.batch_size"),
+    (["network.activation=swish"], "expected one of [relu"),
+    (["algo.lr_actor=0"], "algo.lr_actor=0"),
+    (["algo.lr_critic=-0.001"], "algo.lr_critic"),
+    (["algo.tau=0"], "in (0, 1]"),
+    (["algo.tau=1.5"], "in (0, 1]"),
+    (["algo.gamma=1.0"], "in [0, 1)"),
+    (["algo.gamma=-0.1"], "algo.gamma"),
+    (["algo.policy_delay=0"], "algo.policy_delay"),
+    (["algo.n_critics=0"], "algo.n_critics"),
+    (["total_steps=-10"], "total_steps"),
+    (["learning_starts=-1"], "learning_starts"),
+    (["algo.buffer_size=100", "algo.batch_size=128", "learning_starts=200"], "<= algo.buffer_size"),
+    (["algo.batch_size=300"], "learning_starts=200"),
+    (["env.id=NoSuchEnv-v9"], "NoSuchEnv-v9"),
+    (["env.id=CartPole-v1"], "Discrete action space"),
+    (["env.id=tests.unbounded_env:UnboundedAction-v0"], "unbounded action space"),
+    (["resume=/no/such/run"], "resume=/no/such/run: no such file or directory"),
+    (["eval.episodes=0"], "eval.episodes"),
+    (["eval.every=0"], "eval.every"),
+    (["device=cuda"], "device='cuda' is not available"),
+    (["device=tpu"], "device"),
+    (["env.num_envs=0"], "env.num_envs"),
+    (["algo.utd=0"], "algo.utd"),
+    (["network.hidden_sizes=[256,0]"], "network.hidden_sizes"),
+    (["noise.sigma=-0.2"], "noise.sigma"),
+    (["noise.decay_steps=100"], "noise.sigma_final and noise.decay_steps"),
+    (["checkpoint.keep=0"], "checkpoint.keep"),
+    (["algo.target_noise=-1"], "algo.target_noise"),
+    (["seed=abc"], "seed"),
+    (["algo.tau=[1"], "no viable alternative"),
+]
+
+
+@pytest.mark.parametrize("args,needle", CASES, ids=[" ".join(a) for a, _ in CASES])
+def test_bad_input_fails_with_one_clear_line(args, needle, tmp_path):
+    run = tmp_path / "run"
+    result = run_cli([*TINY, *args, f"hydra.run.dir={run}"], cwd=tmp_path, env={"PYTHONPATH": str(REPO)})
+    assert result.returncode != 0
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: ") and needle in lines[0], lines[0]
+    assert "Traceback" not in result.stdout
+    assert not (run / "checkpoints").exists()
+
+
+def test_full_error_shows_the_traceback(tmp_path):
+    result = run_cli([*TINY, "algo.tau=2", f"hydra.run.dir={tmp_path}"], cwd=tmp_path, env={"HYDRA_FULL_ERROR": "1"})
+    assert result.returncode != 0 and "Traceback" in result.stderr

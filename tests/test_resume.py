@@ -1,0 +1,199 @@
+"""Exact resume after SIGKILL, graceful stop on signals, checkpoint safety, divergence guard."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from rl_cli.checkpoint import FORMAT, Checkpointer, CheckpointError, load
+from rl_cli.train import train
+
+from .conftest import RL_TRAIN, TINY, compose_cfg, run_cli
+
+BASE = ["total_steps=1500", "learning_starts=200", "algo.batch_size=64", "eval.every=300", "eval.episodes=2",
+        "log.every=100", "checkpoint.every=300", "log.progress=false", "threads=1"]
+CASES = {
+    "td3-gaussian": ["env=pendulum", "algo=td3", "noise=gaussian"],
+    "ddpg-ou": ["env=pendulum", "algo=ddpg", "noise=ou"],
+    "td3-ou-3envs": ["env=pendulum", "algo=td3", "noise=ou", "env.num_envs=3"],
+    "td3-hopper-mujoco": ["env=hopper", "algo=td3", "noise=gaussian", "total_steps=1200"],
+}
+
+
+def start(args: list[str]) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    return subprocess.Popen([str(RL_TRAIN), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
+
+
+def wait_for_checkpoint(run_dir: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.monotonic() + timeout
+    while not list((run_dir / "checkpoints").glob("step_*.pt")):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "no checkpoint appeared"
+        time.sleep(0.05)
+
+
+def params(run_dir: Path) -> dict[str, torch.Tensor]:
+    agent = load(run_dir / "checkpoints" / "last.pt")["agent"]
+    return {f"{net}.{k}": v for net in ("actor", "critic", "actor_target", "critic_target")
+            for k, v in agent[net].items()}
+
+
+def column(path: Path, index: int = 0) -> list[str]:
+    return [line.split(",")[index] for line in path.read_text().splitlines()[1:]]
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
+    args = [*BASE, *CASES[case]]
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    reference = start([*args, f"hydra.run.dir={ref}"])  # runs beside the interrupted one (one thread each)
+    proc = start([*args, f"hydra.run.dir={cut}"])
+    wait_for_checkpoint(cut, proc)
+    time.sleep(0.3)  # somewhere after the checkpoint, mid-step
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    assert proc.returncode == -signal.SIGKILL
+    assert (cut / "eval.csv").read_text() != (ref / "eval.csv").read_text()  # really cut short
+
+    resumed = run_cli([*args, f"hydra.run.dir={cut}", "resume=auto"], cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming from" in resumed.stdout
+    assert reference.wait(timeout=300) == 0, reference.communicate()
+    assert (cut / "eval.csv").read_bytes() == (ref / "eval.csv").read_bytes()
+    assert column(cut / "train.csv") == column(ref / "train.csv")  # no duplicate or missing rows
+    assert column(cut / "train.csv", 5) == column(ref / "train.csv", 5)  # same critic losses
+    ref_params, cut_params = params(ref), params(cut)
+    assert ref_params.keys() == cut_params.keys()
+    assert all(torch.equal(ref_params[k], cut_params[k]) for k in ref_params)
+    events = EventAccumulator(str(cut / "tb"))
+    events.Reload()
+    assert [e.step for e in events.Scalars("eval/return_mean")] == [int(s) for s in column(ref / "eval.csv")]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_signal_writes_checkpoint_and_exits_cleanly_then_resumes_exactly(signum, tmp_path):
+    args = [*BASE, "env=pendulum"]
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    reference = start([*args, f"hydra.run.dir={ref}"])
+    proc = start([*args, f"hydra.run.dir={cut}"])
+    wait_for_checkpoint(cut, proc)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signum, err
+    assert f"stopped by {signal.Signals(signum).name} at step" in err and "Traceback" not in err
+    step = int(err.split(" at step ")[1].split(";")[0])
+    assert load(cut / "checkpoints" / "last.pt")["counters"]["step"] == step
+    assert column(cut / "eval.csv")[-1] == str(step // 300 * 300)
+    resumed = run_cli([*args, f"hydra.run.dir={cut}", "resume=auto"], cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert reference.wait(timeout=300) == 0
+    assert (cut / "eval.csv").read_bytes() == (ref / "eval.csv").read_bytes()
+
+
+def test_resume_auto_without_checkpoints_starts_fresh(tmp_path):
+    result = train(compose_cfg([*TINY, "resume=auto"]), run_dir=tmp_path)
+    assert load(tmp_path / "checkpoints" / "last.pt")["counters"]["step"] == 400
+    assert result == float(column(tmp_path / "eval.csv", 2)[-1])
+
+
+def test_keeps_last_k_and_falls_back_past_a_corrupted_newest(tmp_path, capsys):
+    cfg = compose_cfg([*TINY, "checkpoint.every=100", "checkpoint.keep=3"])
+    train(cfg, run_dir=tmp_path)
+    ckpt = Checkpointer(tmp_path, keep=3)
+    history = ckpt.history()
+    assert [p.name for p in history] == [f"step_{s:010d}.pt" for s in (400, 300, 200)]
+    assert os.path.samefile(ckpt.last_path, history[0])
+    assert all(Checkpointer.buffer_path(p).exists() for p in history)
+    data = history[0].read_bytes()
+    history[0].write_bytes(data[: len(data) // 2])  # a torn write of the newest
+    capsys.readouterr()
+    train(compose_cfg([*TINY, "checkpoint.every=100", "checkpoint.keep=3", "total_steps=500", "resume=auto"]),
+          run_dir=tmp_path)
+    captured = capsys.readouterr()
+    assert f"warning: checkpoint {history[0]} is unreadable" in captured.err
+    assert f"resuming from {history[1]} at step 300" in captured.out
+    assert column(tmp_path / "eval.csv") == ["200", "400", "500"]  # the 400 row was re-made after the resume
+
+
+def test_no_valid_checkpoint_stops_with_one_line(tmp_path):
+    train(compose_cfg(TINY), run_dir=tmp_path)
+    for path in Checkpointer(tmp_path).history():
+        path.write_bytes(b"not a checkpoint")
+    result = run_cli([*TINY, f"hydra.run.dir={tmp_path}", "resume=auto"], cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert lines[-1].startswith("error: no valid checkpoint in ")
+
+
+class RunsCode:
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_checkpoint_with_a_pickled_object_is_refused_and_never_run(tmp_path):
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": FORMAT, "payload": RunsCode(str(marker))}, evil)
+    with pytest.raises(CheckpointError, match="refused"):
+        Checkpointer(tmp_path).open(evil)
+    result = run_cli([*TINY, f"hydra.run.dir={tmp_path / 'run'}", f"resume={evil}"], cwd=tmp_path)
+    assert result.returncode == 2
+    assert "refused" in result.stderr.strip().splitlines()[-1]
+    assert not marker.exists()
+
+
+def test_tampered_saved_config_cannot_name_code(tmp_path):
+    run = tmp_path / "run"
+    assert run_cli([*TINY, f"hydra.run.dir={run}"], cwd=tmp_path).returncode == 0
+    saved = run / ".hydra" / "config.yaml"
+    marker = tmp_path / "pwned"
+    text = saved.read_text().replace("_target_: rl_cli.noise.GaussianNoise", "_target_: os.system")
+    saved.write_text(text + "\n# tampered\n")
+    assert "os.system" in saved.read_text()
+    again = run_cli(["--config-path", str(run / ".hydra"), "--config-name", "config",
+                     f"hydra.run.dir={tmp_path / 'again'}", f"+noise.command=touch {marker}"], cwd=tmp_path)
+    assert again.returncode == 2
+    assert "only classes inside rl_cli" in again.stderr.strip().splitlines()[-1]
+    assert not marker.exists()
+
+
+def test_incompatible_resume_is_refused(tmp_path):
+    train(compose_cfg(TINY), run_dir=tmp_path / "a")
+    result = run_cli([*TINY, "algo=ddpg", f"hydra.run.dir={tmp_path / 'b'}", f"resume={tmp_path / 'a'}"],
+                     cwd=tmp_path)
+    assert result.returncode == 2
+    line = result.stderr.strip().splitlines()[-1]
+    assert "resume:" in line and "algo." in line
+    other_env = run_cli([*TINY, "env.id=MountainCarContinuous-v0", f"hydra.run.dir={tmp_path / 'c'}",
+                         f"resume={tmp_path / 'a' / 'checkpoints' / 'last.pt'}"], cwd=tmp_path)
+    assert other_env.returncode == 2 and "env.id" in other_env.stderr.strip().splitlines()[-1]
+
+
+def test_divergence_stops_with_message_and_diverged_checkpoint(tmp_path):
+    result = run_cli([*TINY, "algo.reward_scale=1e38", f"hydra.run.dir={tmp_path}"], cwd=tmp_path)
+    assert result.returncode == 3, result.stderr
+    line = result.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: training diverged at step ") and "critic_loss" in line
+    assert (tmp_path / "checkpoints" / "diverged.pt").exists()
+    assert load(tmp_path / "checkpoints" / "last.pt")["counters"]["step"] == 200  # the last good one
+
+
+def test_without_buffer_checkpoints_resume_warns(tmp_path, capsys):
+    train(compose_cfg([*TINY, "checkpoint.replay_buffer=false"]), run_dir=tmp_path)
+    assert not list((tmp_path / "checkpoints").glob("*.buffer.pt"))
+    assert "inexact" in capsys.readouterr().err
+    train(compose_cfg([*TINY, "checkpoint.replay_buffer=false", "total_steps=500", "resume=auto"]),
+          run_dir=tmp_path)
+    assert "holds no replay buffer" in capsys.readouterr().err
