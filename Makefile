@@ -13,7 +13,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(EXTRAS)
 export MUJOCO_GL ?= egl
 
-.PHONY: venv train test test-fast lint clean
+.PHONY: venv train test test-fast lint bench clean
 
 venv: $(STAMP)
 
@@ -35,6 +35,11 @@ test-fast: venv
 
 lint: venv
 	$(BIN)/ruff check .
+
+bench:
+	$(MAKE) venv EXTRAS=dev,bench
+	$(BIN)/python benchmarks/sps.py
+	$(BIN)/python benchmarks/checkpoint_cost.py
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache
