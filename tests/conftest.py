@@ -37,6 +37,11 @@ def run_cli(args: Sequence[str], cwd: Path, env: dict[str, str] | None = None,
                           timeout=timeout)
 
 
-@pytest.fixture
-def tiny_overrides() -> list[str]:
-    return list(TINY)
+@pytest.fixture(autouse=True)
+def restore_torch_threads():
+    """build() applies cfg.threads process-wide; keep one test's setting from leaking into the next."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)

@@ -62,7 +62,8 @@ def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.communicate()
     assert proc.returncode == -signal.SIGKILL
-    assert (cut / "eval.csv").read_text() != (ref / "eval.csv").read_text()  # really cut short
+    total = int([a for a in args if a.startswith("total_steps=")][-1].split("=")[1])
+    assert int(column(cut / "eval.csv")[-1]) < total  # really cut short before the end
 
     resumed = run_cli([*args, f"hydra.run.dir={cut}", "resume=auto"], cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
