@@ -198,3 +198,37 @@ def test_without_buffer_checkpoints_resume_warns(tmp_path, capsys):
     train(compose_cfg([*TINY, "checkpoint.replay_buffer=false", "total_steps=500", "resume=auto"]),
           run_dir=tmp_path)
     assert "holds no replay buffer" in capsys.readouterr().err
+
+
+def test_graceful_stop_flags_first_signal_and_second_ctrl_c_interrupts():
+    from rl_cli.signals import GracefulStop
+
+    stop = GracefulStop().install()
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.requested and stop.signum == signal.SIGINT
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    finally:
+        stop.uninstall()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_preemption_signal_chains_to_the_handler_installed_before():
+    from rl_cli.signals import GracefulStop
+
+    calls = []
+
+    def submitit_like(signum, frame):
+        calls.append(signum)
+
+    previous = signal.signal(signal.SIGUSR2, submitit_like)
+    stop = GracefulStop().install()
+    try:
+        os.kill(os.getpid(), signal.SIGUSR2)
+        assert stop.requested and calls == []  # ours first: the loop checkpoints before handing over
+        stop.chained_handler()(stop.signum, None)
+        assert calls == [signal.SIGUSR2]
+    finally:
+        stop.uninstall()
+        signal.signal(signal.SIGUSR2, previous)
