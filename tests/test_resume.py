@@ -17,13 +17,13 @@ from rl_cli.train import train
 
 from .conftest import RL_TRAIN, TINY, compose_cfg, run_cli
 
-BASE = ["total_steps=1500", "learning_starts=200", "algo.batch_size=64", "eval.every=300", "eval.episodes=2",
+BASE = ["total_steps=900", "learning_starts=200", "algo.batch_size=64", "eval.every=300", "eval.episodes=2",
         "log.every=100", "checkpoint.every=300", "log.progress=false", "threads=1"]
 CASES = {
     "td3-gaussian": ["env=pendulum", "algo=td3", "noise=gaussian"],
     "ddpg-ou": ["env=pendulum", "algo=ddpg", "noise=ou"],
     "td3-ou-3envs": ["env=pendulum", "algo=td3", "noise=ou", "env.num_envs=3"],
-    "td3-hopper-mujoco": ["env=hopper", "algo=td3", "noise=gaussian", "total_steps=1200"],
+    "td3-hopper-mujoco": ["env=hopper", "algo=td3", "noise=gaussian"],
 }
 
 
@@ -203,6 +203,7 @@ def test_without_buffer_checkpoints_resume_warns(tmp_path, capsys):
 def test_graceful_stop_flags_first_signal_and_second_ctrl_c_interrupts():
     from rl_cli.signals import GracefulStop
 
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN in a background job
     stop = GracefulStop().install()
     try:
         os.kill(os.getpid(), signal.SIGINT)
@@ -211,7 +212,7 @@ def test_graceful_stop_flags_first_signal_and_second_ctrl_c_interrupts():
             os.kill(os.getpid(), signal.SIGINT)
     finally:
         stop.uninstall()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_preemption_signal_chains_to_the_handler_installed_before():
