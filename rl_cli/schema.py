@@ -12,7 +12,7 @@ from enum import Enum
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from rl_cli.errors import ConfigError
 
@@ -146,15 +146,8 @@ def _require(ok: bool, key: str, allowed: str, value: Any) -> None:
 
 
 def _check_positive(cfg: DictConfig, key: str) -> None:
-    value = _get(cfg, key)
+    value = OmegaConf.select(cfg, key)
     _require(value is not None and value > 0, key, "> 0", value)
-
-
-def _get(cfg: DictConfig, key: str) -> Any:
-    node: Any = cfg
-    for part in key.split("."):
-        node = node[part]
-    return node
 
 
 def validate(cfg: DictConfig) -> None:
@@ -166,7 +159,7 @@ def validate(cfg: DictConfig) -> None:
         _check_positive(cfg, key)
     for key in ("algo.gamma", "algo.tau", "algo.lr_actor", "algo.lr_critic", "algo.target_noise",
                 "algo.target_noise_clip", "algo.utd", "algo.reward_scale", "noise.sigma"):
-        value = _get(cfg, key)
+        value = OmegaConf.select(cfg, key)
         _require(math.isfinite(value), key, "a finite number", value)
     _require(0.0 <= algo.gamma < 1.0, "algo.gamma", "in [0, 1)", algo.gamma)
     _require(0.0 < algo.tau <= 1.0, "algo.tau", "in (0, 1]", algo.tau)

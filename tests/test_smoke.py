@@ -47,18 +47,19 @@ def test_algo_noise_smoke_run_leaves_contract_files(algo, noise, tmp_path, capsy
 
 
 def test_checkpoint_restores_the_policy(tmp_path):
-    cfg = compose_cfg(TINY)
-    train(cfg, run_dir=tmp_path)
     from rl_cli.build import build_agent
 
+    cfg = compose_cfg(TINY)
+    train(cfg, run_dir=tmp_path)
     ckpt = load(tmp_path / "checkpoints" / "last.pt")
-    agent = build_agent(cfg, 3, 1, torch.device("cpu"))
-    agent.load_state_dict(ckpt["agent"])
+    fresh = build_agent(cfg, 3, 1, torch.device("cpu"))
+    restored = build_agent(cfg, 3, 1, torch.device("cpu"))
+    restored.load_state_dict(ckpt["agent"])
     obs = torch.randn(5, 3)
-    again = build_agent(cfg, 3, 1, torch.device("cpu"))
-    again.load_state_dict(ckpt["agent"])
-    assert torch.equal(agent.act(obs), again.act(obs))
-    assert agent.updates == 200
+    for name, tensor in ckpt["agent"]["actor"].items():
+        assert torch.equal(restored.actor.state_dict()[name], tensor)
+    assert not torch.equal(fresh.act(obs), restored.act(obs))  # the trained policy, not a new one
+    assert restored.updates == 200 and restored.actor_opt.state_dict()["state"]
 
 
 def test_same_seed_runs_write_identical_eval_csv(tmp_path):
