@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import random
 import re
+import shutil
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -184,8 +185,6 @@ class Checkpointer:
 
 def _copy_logs(source_run: Path, run_dir: Path) -> None:
     """Continuing another run's checkpoint in a new run dir: bring its CSV logs and TensorBoard events along."""
-    import shutil
-
     if source_run.resolve() == run_dir.resolve():
         return
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -81,7 +81,6 @@ class Progress:
         self.every = max(1, total // 20)
         self.last_line = 0
         self.start = time.perf_counter()
-        self.step = 0
 
     def update(self, step: int, sps: float | None, last_eval: float | None) -> None:
         if not self.enabled:
