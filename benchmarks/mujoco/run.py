@@ -2,12 +2,15 @@
 
     python benchmarks/mujoco/run.py                      # TD3 then DDPG, Hopper + HalfCheetah, seeds 0-2, 300k
     python benchmarks/mujoco/run.py --algos td3 --jobs 2  # TD3 only
+    python benchmarks/mujoco/run.py --algos ddpg --seeds 0,1  # DDPG with fewer seeds
     python benchmarks/mujoco/run.py --report-only        # rebuild the report from what has run so far
 
 Settings are the paper's (the defaults: the seed's hyper-parameter table, 25k uniform warm-up steps, 10
 deterministic eval episodes every 5k steps). The sweep lives in a fixed directory with resume=auto and frequent
-checkpoints, so running the same command again continues every unfinished run where it stopped. Results (rl-report
-output, each run's eval.csv, the table beside the paper's numbers) are copied to benchmarks/mujoco/results/.
+checkpoints, so running the same command again continues every unfinished run where it stopped. Each algorithm is
+its own sweep in ``<sweep-dir>/<algo>``, so the algorithms may run with different seed lists. Results (rl-report over
+every finished run of all sweeps, each run's eval.csv, the table beside the paper's numbers) are copied to
+benchmarks/mujoco/results/.
 """
 
 from __future__ import annotations
@@ -31,11 +34,11 @@ BIN = Path(sys.executable).parent
 PAPER_TD3 = {"Hopper-v5": {100_000: 660, 300_000: 2410}, "HalfCheetah-v5": {100_000: 5513, 300_000: 7697}}
 
 
-def sweep_command(args: argparse.Namespace) -> list[str]:
+def sweep_command(args: argparse.Namespace, algo: str) -> list[str]:
     return [str(BIN / "rl-train"), "-m", "hydra/launcher=parallel", f"hydra.launcher.n_jobs={args.jobs}",
-            f"algo={args.algos}", f"env={args.envs}", f"seed={args.seeds}", f"total_steps={args.steps}",
+            f"algo={algo}", f"env={args.envs}", f"seed={args.seeds}", f"total_steps={args.steps}",
             f"checkpoint.every={args.checkpoint_every}", "resume=auto", "log.progress=false",
-            f"hydra.sweep.dir={args.sweep_dir}"]
+            f"hydra.sweep.dir={args.sweep_dir / algo}"]
 
 
 def eval_at(run, step: int) -> float | None:
@@ -51,12 +54,12 @@ def train_hours(path: Path) -> float:
     return float(rows[-1]["time_s"]) / 3600 if rows else 0.0
 
 
-def collect(args: argparse.Namespace, wall_s: float | None, command: list[str]) -> None:
+def collect(args: argparse.Namespace, wall_s: float | None, commands: list[list[str]]) -> None:
     sys.path.insert(0, str(REPO))
     from rl_cli.report import report
     from rl_cli.runs import find_runs
 
-    everything = find_runs([args.sweep_dir])
+    everything = find_runs(sorted(p for p in args.sweep_dir.iterdir() if p.is_dir()))
     runs = [r for r in everything if r.status == "finished"]
     waiting = [r for r in everything if r.status != "finished"]
     if not runs:
@@ -89,7 +92,7 @@ def collect(args: argparse.Namespace, wall_s: float | None, command: list[str]) 
     with open(RESULTS / "sessions.log", "a") as log:
         log.write(f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}  host={platform.node()} cpus={os.cpu_count()} "
                   f"python={platform.python_version()}  wall_s={wall_s if wall_s is None else round(wall_s)}  "
-                  f"command: {' '.join(command[1:])}\n")
+                  f"commands: {' ; '.join(' '.join(c[1:]) for c in commands)}\n")
     print(table)
 
 
@@ -104,16 +107,18 @@ def main() -> None:
     parser.add_argument("--sweep-dir", type=Path, default=REPO / "outputs" / "benchmark" / "mujoco")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
-    command = sweep_command(args)
+    commands = [sweep_command(args, algo) for algo in args.algos.split(",")]
     wall = None
     if not args.report_only:
-        print(" ".join(command), flush=True)
         started = time.perf_counter()
-        result = subprocess.run(command, cwd=REPO)
+        for command in commands:  # TD3 first: the issue's order
+            print(" ".join(command), flush=True)
+            result = subprocess.run(command, cwd=REPO)
+            if result.returncode != 0:
+                print(f"the sweep exited with {result.returncode}; reporting what has run", file=sys.stderr)
+                break
         wall = time.perf_counter() - started
-        if result.returncode != 0:
-            print(f"the sweep exited with {result.returncode}; reporting what has run", file=sys.stderr)
-    collect(args, wall, command)
+    collect(args, wall, commands)
 
 
 if __name__ == "__main__":
