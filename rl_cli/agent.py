@@ -14,24 +14,12 @@ import copy
 from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from rl_cli.buffer import Batch
 from rl_cli.networks import Actor, CriticEnsemble
 from rl_cli.normalizer import ObsNormalizer
-
-
-def _adam(params, lr: float, weight_decay: float = 0.0) -> torch.optim.Adam:
-    """Fused Adam: the same update rule as torch.optim.Adam, in one kernel over all parameters."""
-    return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay, fused=True)
-
-
-@torch.no_grad()
-def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
-    """theta' <- tau * theta + (1 - tau) * theta', for all parameters at once."""
-    target_params = list(target.parameters())
-    online_params = list(online.parameters())
-    torch._foreach_lerp_(target_params, online_params, tau)
+from rl_cli.optim import FlatAdam, flatten_parameters, soft_update
 
 
 class TD3Agent:
@@ -46,11 +34,14 @@ class TD3Agent:
         self.obs_normalizer = obs_normalizer.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_opt = _adam(self.actor.parameters(), lr_actor)
-        self.critic_opt = _adam(self.critic.parameters(), lr_critic, critic_weight_decay)
+        # one flat tensor per network: Adam, zeroing, clipping and the target update are one kernel each
+        self.actor_opt = FlatAdam(self.actor, lr_actor, grad_clip_norm=grad_clip_norm)
+        self.critic_opt = FlatAdam(self.critic, lr_critic, critic_weight_decay, grad_clip_norm)
+        self.actor_target_params = flatten_parameters(self.actor_target)
+        self.critic_target_params = flatten_parameters(self.critic_target)
         self.gamma, self.tau, self.policy_delay = gamma, tau, policy_delay
         self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
-        self.reward_scale, self.grad_clip_norm = reward_scale, grad_clip_norm
+        self.reward_scale = reward_scale
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         self.updates = 0  # critic updates so far; the actor updates on every policy_delay-th
         if compile:  # same mathematics, fused kernels; costs compile time at the first updates
@@ -77,13 +68,6 @@ class TD3Agent:
         q_next = self.critic_target(next_obs, self.target_action(next_obs)).amin(dim=0)
         return self.reward_scale * rew.unsqueeze(-1) + self.gamma * (1.0 - terminated.unsqueeze(-1)) * q_next
 
-    def _step(self, optimizer: torch.optim.Optimizer, loss: Tensor, module: nn.Module) -> None:
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.grad_clip_norm is not None:
-            nn.utils.clip_grad_norm_(module.parameters(), self.grad_clip_norm, foreach=True)
-        optimizer.step()
-
     def critic_loss(self, obs: Tensor, act: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
         """sum_i mean((Q_i(s, a) - y)^2), and the mean Q for the logs."""
         q = self.critic(obs, act)
@@ -99,14 +83,14 @@ class TD3Agent:
         next_obs = self.obs_normalizer(batch.next_obs)
         y = self.td_target(batch.rew, next_obs, batch.terminated)
         critic_loss, q_mean = self.critic_loss(obs, batch.act, y)
-        self._step(self.critic_opt, critic_loss, self.critic)
+        self.critic_opt.step(critic_loss)
         self.updates += 1
         metrics = {"critic_loss": critic_loss.detach(), "q_mean": q_mean, "target_q_mean": y.mean()}
         if self.updates % self.policy_delay == 0:
             actor_loss = self.actor_loss(obs)
-            self._step(self.actor_opt, actor_loss, self.actor)
-            soft_update(self.actor_target, self.actor, self.tau)
-            soft_update(self.critic_target, self.critic, self.tau)
+            self.actor_opt.step(actor_loss)
+            soft_update(self.actor_target_params, self.actor_opt.params, self.tau)
+            soft_update(self.critic_target_params, self.critic_opt.params, self.tau)
             metrics["actor_loss"] = actor_loss.detach()
         return metrics
 

@@ -8,10 +8,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from rl_cli.agent import TD3Agent, soft_update
+from rl_cli.agent import TD3Agent
 from rl_cli.buffer import Batch
 from rl_cli.networks import Actor, CriticEnsemble
 from rl_cli.normalizer import ObsNormalizer
+from rl_cli.optim import flatten_parameters, soft_update
 
 OBS, ACT, HIDDEN, B = 3, 2, [5, 4], 6
 
@@ -124,8 +125,9 @@ def test_soft_update_formula():
     torch.manual_seed(0)
     online, target = Actor(OBS, ACT, HIDDEN), Actor(OBS, ACT, HIDDEN)
     before = _snapshot(target)
-    soft_update(target, online, 0.25)
-    for b, o, t in zip(before, online.parameters(), target.parameters(), strict=False):
+    soft_update(flatten_parameters(target), flatten_parameters(online), 0.25)
+    for b, o, t in zip(before, online.parameters(), target.parameters(), strict=True):
+        assert not torch.equal(t, b)
         torch.testing.assert_close(t, 0.25 * o + 0.75 * b)
 
 
@@ -155,8 +157,9 @@ def test_actor_loss_is_minus_mean_q1_and_leaves_critics_alone():
     with torch.no_grad():
         torch.testing.assert_close(q1, hand_critic(agent.critic, 0, obs, actions))
     (-q1.mean()).backward()
-    assert all(p.grad is None for p in agent.critic.parameters())
-    assert all(p.grad is not None for p in agent.actor.parameters())
+    # gradients are views into one flat zeroed tensor per network: the critic's stay zero
+    assert not agent.critic_opt.params.grad.any()
+    assert all(p.grad.any() for p in agent.actor.parameters())
 
 
 def test_ddpg_has_one_critic_and_no_smoothing():

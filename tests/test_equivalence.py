@@ -1,5 +1,6 @@
-"""The fast agent (critic ensemble, batched matmuls, fused Adam, foreach lerp, frozen-weight actor loss) against a
-plain reference TD3 written the textbook way: separate critic modules, torch.optim.Adam, parameter loops."""
+"""The fast agent (critic ensemble, batched matmuls, flat parameters with fused Adam and one-kernel lerp,
+frozen-weight actor loss) against a plain reference TD3 written the textbook way: separate critic modules,
+torch.optim.Adam, parameter loops."""
 
 from __future__ import annotations
 

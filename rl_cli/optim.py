@@ -1,0 +1,83 @@
+"""Flat parameter storage and Adam over it: one tensor per network instead of one per layer.
+
+A network's parameters become views into one contiguous tensor and their gradients views into another, so zeroing
+the gradients, the Adam step, gradient-norm clipping and the soft target update are each one kernel over all of a
+network's parameters. Adam, weight decay and lerp are elementwise and the gradient norm is the norm of all
+gradients together, so the results are exactly those of the per-parameter versions.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+
+def flatten_parameters(module: nn.Module) -> Tensor:
+    """Move the module's parameters into one flat tensor and return it; each parameter becomes a view into it.
+
+    The returned tensor's ``.grad`` is a flat zero tensor and each parameter's ``.grad`` a view into it; backward
+    accumulates into those views, so zero them (never set them to None) before each backward. Call this after the
+    module has moved to its device: moving it again would copy the parameters out of the flat tensor.
+    """
+    params = list(module.parameters())
+    first = params[0]
+    flat = torch.empty(sum(p.numel() for p in params), dtype=first.dtype, device=first.device)
+    grad = torch.zeros_like(flat)
+    offset = 0
+    for param in params:
+        n = param.numel()
+        flat[offset:offset + n].copy_(param.detach().reshape(-1))
+        param.data = flat[offset:offset + n].view_as(param)
+        param.grad = grad[offset:offset + n].view_as(param)
+        offset += n
+    flat.grad = grad
+    return flat
+
+
+@torch.no_grad()
+def soft_update(target: Tensor, online: Tensor, tau: float) -> None:
+    """theta' <- tau * theta + (1 - tau) * theta', on two flat parameter tensors."""
+    target.lerp_(online, tau)
+
+
+class FlatAdam:
+    """torch.optim.Adam (fused kernel) over a module's flattened parameters, with optional gradient clipping."""
+
+    def __init__(self, module: nn.Module, lr: float, weight_decay: float = 0.0,
+                 grad_clip_norm: float | None = None):
+        self.params = flatten_parameters(module)
+        self.grad_clip_norm = grad_clip_norm
+        self.optimizer = torch.optim.Adam([self.params], lr=lr, weight_decay=weight_decay, fused=True)
+
+    def step(self, loss: Tensor) -> None:
+        """Zero the gradients, backpropagate ``loss``, clip the gradient norm if set, apply Adam."""
+        grad = self.params.grad
+        grad.zero_()
+        loss.backward()
+        if self.grad_clip_norm is not None:
+            nn.utils.clip_grad_norm_([self.params], self.grad_clip_norm)
+        self.optimizer.step()
+
+    def state_dict(self) -> dict[str, Any]:
+        return self.optimizer.state_dict()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Load this class's state, or a per-parameter torch.optim.Adam state (older checkpoints), flattened."""
+        if len(state["param_groups"][0]["params"]) > 1:
+            state = _flatten_adam_state(state)
+        self.optimizer.load_state_dict(state)
+
+
+def _flatten_adam_state(state: dict[str, Any]) -> dict[str, Any]:
+    """A per-parameter Adam state dict as the state of one flat parameter (same order as module.parameters())."""
+    group = state["param_groups"][0]
+    flat_group = [{**group, "params": [0]}]
+    if not state["state"]:  # never stepped
+        return {"state": {}, "param_groups": flat_group}
+    per_param = [state["state"][i] for i in group["params"]]
+    flat = {"step": per_param[0]["step"]}
+    for key in ("exp_avg", "exp_avg_sq"):
+        flat[key] = torch.cat([s[key].reshape(-1) for s in per_param])
+    return {"state": {0: flat}, "param_groups": flat_group}
