@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
+import textwrap
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass
@@ -132,6 +133,11 @@ def check_runs(runs: list[RunRecord], groups: list[Group]) -> list[str]:
     return notes
 
 
+def legend_label(variant: str, runs: int, width: int = 44) -> str:
+    """The variant and its seed count, wrapped at spaces so a long sweep label cannot squeeze the axes."""
+    return textwrap.fill(f"{variant} (n={runs})", width=width, break_long_words=False, break_on_hyphens=False)
+
+
 def plot_curves(groups: list[Group], path: Path, confidence: float, resamples: int) -> None:
     import matplotlib
 
@@ -143,7 +149,7 @@ def plot_curves(groups: list[Group], path: Path, confidence: float, resamples: i
     for ax, env in zip(axes[0], envs, strict=True):
         for group in (g for g in groups if g.env == env):
             steps, mean, low, high, _ = curve(group, confidence, resamples)
-            (line,) = ax.plot(steps, mean, label=f"{group.variant} (n={len(group.runs)})")
+            (line,) = ax.plot(steps, mean, label=legend_label(group.variant, len(group.runs)))
             ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set_title(env)
         ax.set_xlabel("environment steps")

@@ -12,7 +12,7 @@ import pytest
 import yaml
 from scipy.stats import trim_mean
 
-from rl_cli.report import bootstrap_ci, group_runs, iqm, report
+from rl_cli.report import bootstrap_ci, group_runs, iqm, legend_label, report
 from rl_cli.runs import find_runs, write_sweep_index
 
 RL_REPORT = Path(sys.executable).parent / "rl-report"
@@ -125,3 +125,14 @@ def test_rl_report_bad_input_is_one_line(tmp_path, args, needle):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], result.stderr
     assert not (tmp_path / "empty" / "report.md").exists()
+
+
+def test_legend_label_wraps_long_variants_at_spaces_and_keeps_every_override():
+    variant = ("td3 algo.batch_size=100 algo.lr_actor=0.001 algo.lr_critic=0.001 learning_starts=1000 "
+               "network.hidden_sizes=[400,300]")
+    label = legend_label(variant, 3, width=44)
+    lines = label.split("\n")
+    assert len(lines) > 1
+    assert all(len(line) <= 44 for line in lines)
+    assert label.replace("\n", " ") == f"{variant} (n=3)"
+    assert legend_label("td3", 2) == "td3 (n=2)"
