@@ -36,6 +36,7 @@ log:
 resume: null          # auto (newest valid checkpoint in this run dir, else fresh) | <run dir> | <file.pt>
 
 hydra:
+  output_subdir: null       # rl-train writes .hydra/ itself, once the run dir is known to be this run's
   callbacks:
     sweep_index:            # index.csv at the sweep root: job, status, final return, overrides
       _target_: rl_cli.callbacks.SweepIndex

@@ -45,6 +45,11 @@ class ReplayBuffer:
         self.transitions = 0  # sampleable rows
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
 
+    @staticmethod
+    def estimate_bytes(capacity: int, obs_dim: int, act_dim: int) -> int:
+        """Bytes the preallocated storage will take: obs, act, rew (float32), terminated, next_row, sampleable."""
+        return capacity * (4 * obs_dim + 4 * act_dim + 4 + 1 + 8 + 1)
+
     def __len__(self) -> int:
         """Number of complete (sampleable) transitions."""
         return self.transitions
@@ -111,8 +116,12 @@ class ReplayBuffer:
     _STORED = ("obs", "act", "rew", "terminated", "next_row", "sampleable")
 
     def state_dict(self) -> dict[str, Any]:
-        """The filled rows only (views, no copy), the write position and the sampling generator."""
-        state: dict[str, Any] = {name: getattr(self, name)[: self.size] for name in self._STORED}
+        """The filled rows only, the write position and the sampling generator.
+
+        The rows are copied: torch.save writes a view's whole storage, so a view of the first rows would put the
+        full preallocated buffer (1.5 GB for Humanoid) into every file.
+        """
+        state: dict[str, Any] = {name: getattr(self, name)[: self.size].clone() for name in self._STORED}
         return {**state, "capacity": self.capacity, "pending": torch.as_tensor(self.pending), "pos": self.pos,
                 "size": self.size, "transitions": self.transitions, "generator": self.generator.get_state()}
 

@@ -16,9 +16,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from rl_cli.agent import TD3Agent
 from rl_cli.buffer import ReplayBuffer
-from rl_cli.checkpoint import Checkpointer
-from rl_cli.envs import make_env, make_render_env, make_vector_env
-from rl_cli.errors import ConfigError
+from rl_cli.checkpoint import Checkpointer, Resumable
+from rl_cli.envs import make_env, make_render_env, make_vector_env, probe_env
+from rl_cli.errors import CheckpointError, ConfigError
 from rl_cli.logger import RunLogger
 from rl_cli.networks import Actor, CriticEnsemble
 from rl_cli.noise import ExplorationNoise
@@ -79,11 +79,34 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def instantiate_safely(node: DictConfig, **kwargs: Any) -> Any:
-    """instantiate() restricted to rl_cli's own classes, so a tampered config cannot name arbitrary code."""
-    target = str(node.get("_target_", ""))
-    if not target.startswith(ALLOWED_TARGET_PREFIX):
-        raise ConfigError(f"_target_={target!r} is not allowed: only classes inside rl_cli may be built")
+def _targets(node: Any, key: str = "") -> list[tuple[str, str]]:
+    """Every _target_ in a config node, nested ones included, with its dotted key."""
+    found = []
+    if isinstance(node, dict):
+        for name, value in node.items():
+            full = f"{key}.{name}" if key else str(name)
+            if name == "_target_":
+                found.append((full, str(value)))
+            else:
+                found += _targets(value, full)
+    elif isinstance(node, list):
+        for i, value in enumerate(node):
+            found += _targets(value, f"{key}[{i}]")
+    return found
+
+
+def instantiate_safely(node: DictConfig, key: str, **kwargs: Any) -> Any:
+    """instantiate() restricted to rl_cli's own classes, so a tampered config cannot name arbitrary code.
+
+    Every _target_ in the node is checked, nested ones too: instantiate builds those recursively.
+    """
+    plain = OmegaConf.to_container(node, resolve=True)
+    targets = _targets(plain, key)
+    if not targets:
+        raise ConfigError(f"{key}._target_ is missing: only classes inside rl_cli may be built")
+    for where, target in targets:
+        if not target.startswith(ALLOWED_TARGET_PREFIX):
+            raise ConfigError(f"{where}={target!r} is not allowed: only classes inside rl_cli may be built")
     return instantiate(node, **kwargs)
 
 
@@ -106,18 +129,49 @@ def build_policy(config: dict[str, Any], agent_state: dict[str, Any], obs_dim: i
     """A saved agent (weights and observation normaliser) from a checkpoint's config, for evaluation."""
     cfg = OmegaConf.create({**config, "compile": False})
     agent = build_agent(cfg, obs_dim, act_dim, resolve_device(device))
-    agent.load_state_dict(agent_state)
+    load_agent_state(agent, agent_state, "the checkpoint")
     return agent
+
+
+def load_agent_state(agent: TD3Agent, agent_state: dict[str, Any], source: Any) -> None:
+    """Load saved agent weights; keys or shapes that do not fit are one CheckpointError naming the file."""
+    try:
+        agent.load_state_dict(agent_state)
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        first = (str(exc).strip().splitlines() or [""])[0][:160]
+        raise CheckpointError(f"checkpoint {source} does not fit this run's agent ({type(exc).__name__}: "
+                              f"{first})") from exc
+
+
+def available_memory() -> int | None:
+    """Bytes the kernel says can be allocated without swapping (MemAvailable), or None where it does not say."""
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def check_buffer_fits(capacity: int, obs_dim: int, act_dim: int) -> None:
+    """Refuse a replay buffer larger than the free memory before allocating it (the OOM killer gives no line)."""
+    needed, free = ReplayBuffer.estimate_bytes(capacity, obs_dim, act_dim), available_memory()
+    if free is not None and needed > free:
+        raise ConfigError(f"algo.buffer_size={capacity} needs {needed / 2**30:.1f} GiB for {obs_dim}-dim "
+                          f"observations, more than the {free / 2**30:.1f} GiB free: lower algo.buffer_size")
 
 
 def build_checkpointer(cfg: DictConfig, run_dir: Path) -> Checkpointer:
     return Checkpointer(run_dir, keep=cfg.checkpoint.keep, replay_buffer=cfg.checkpoint.replay_buffer)
 
 
-def build(cfg: DictConfig, run_dir: Path, resume_step: int | None = None) -> tuple[Components, LoopSettings]:
-    """Seed, then build envs, agent, buffer, noise, logger and checkpointer for one run.
+def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tuple[Components, LoopSettings]:
+    """Seed, then build envs, agent, buffer, noise, logger and checkpointer for one run (nothing touches disk).
 
-    ``resume_step``: the logs continue from that step instead of starting empty.
+    ``resume``: the checkpoint the run continues; its agent is checked against the built one here, before any
+    log is cut, and the logs continue from its step instead of starting empty.
     """
     device = resolve_device(cfg.device)
     if cfg.threads is not None:
@@ -127,15 +181,19 @@ def build(cfg: DictConfig, run_dir: Path, resume_step: int | None = None) -> tup
     kwargs = OmegaConf.to_container(env_cfg.kwargs, resolve=True)
     envs = make_vector_env(env_cfg.id, env_cfg.num_envs, kwargs, env_cfg.max_episode_steps)
     eval_env = make_env(env_cfg.id, kwargs, env_cfg.max_episode_steps)
+    probe_env(eval_env, env_cfg.id, kwargs)
     obs_dim = int(np.prod(envs.single_observation_space.shape))
     act_dim = int(np.prod(envs.single_action_space.shape))
     agent = build_agent(cfg, obs_dim, act_dim, device)
+    if resume is not None:
+        load_agent_state(agent, resume.state["agent"], resume.path)
+    check_buffer_fits(cfg.algo.buffer_size, obs_dim, act_dim)
     buffer = ReplayBuffer(cfg.algo.buffer_size, obs_dim, act_dim, env_cfg.num_envs, device, seed=cfg.seed + 2)
-    noise = instantiate_safely(cfg.noise, num_envs=env_cfg.num_envs, act_dim=act_dim, seed=cfg.seed + 3)
+    noise = instantiate_safely(cfg.noise, "noise", num_envs=env_cfg.num_envs, act_dim=act_dim, seed=cfg.seed + 3)
     components = Components(
         envs=envs, eval_env=eval_env, agent=agent, buffer=buffer, noise=noise,
         warmup_rng=np.random.default_rng(cfg.seed + 4),
-        logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress, resume_step),
+        logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress, None if resume is None else resume.step),
         checkpointer=build_checkpointer(cfg, run_dir),
         video_env=make_render_env(env_cfg.id, kwargs, env_cfg.max_episode_steps, cfg.eval.video_size)
         if cfg.eval.record_video else None,

@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import random
 import re
-import shutil
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -21,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_cli.errors import CheckpointError
+from rl_cli.errors import CheckpointError, WriteError
 
 FORMAT = "rl_cli-checkpoint-1"
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
@@ -46,7 +45,12 @@ def save_atomic(state: dict[str, Any], path: Path) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except (OSError, RuntimeError) as exc:  # disk full, a size limit, read-only (torch reports RuntimeError)
+        Path(tmp).unlink(missing_ok=True)
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).strip().splitlines()[0]
+        raise WriteError(f"cannot write {path} ({reason[:160]}; disk full?): the previous checkpoint is kept "
+                         "and stays valid") from exc
+    except BaseException:  # a second Ctrl-C mid-write included: no partial file stays behind
         Path(tmp).unlink(missing_ok=True)
         raise
     _fsync_dir(path.parent)
@@ -73,14 +77,37 @@ def _describe(exc: BaseException) -> str:
     return f"unreadable ({type(exc).__name__}: {first[:160]})"
 
 
+# What every checkpoint holds, and the type of each part: a file with the tag but not this shape is refused.
+REQUIRED = {"agent": dict, "noise": dict, "loop": dict, "warmup_rng": dict, "envs": list, "rng": dict,
+            "config": dict, "counters": dict}
+REQUIRED_CONFIG = ("seed", "algo", "env", "eval")
+
+
+def check_structure(state: dict[str, Any], path: Path) -> None:
+    """Raise CheckpointError naming the first missing or mistyped part of a tagged checkpoint."""
+    for key, kind in REQUIRED.items():
+        if not isinstance(state.get(key), kind):
+            found = "missing" if key not in state else f"a {type(state[key]).__name__}"
+            raise CheckpointError(f"checkpoint {path} is damaged: '{key}' should be a {kind.__name__}, is {found}")
+    missing = [k for k in REQUIRED_CONFIG if k not in state["config"]]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} is damaged: its config lacks {', '.join(missing)}")
+    step = state["counters"].get("step")
+    if not isinstance(step, int) or step < 0:
+        raise CheckpointError(f"checkpoint {path} is damaged: counters.step={step!r} is not a step number")
+    if state.get("has_buffer") and not isinstance(state.get("buffer_file"), str):
+        raise CheckpointError(f"checkpoint {path} is damaged: it has a buffer but no buffer_file name")
+
+
 def load_validated(path: Path) -> dict[str, Any]:
-    """Load a checkpoint and check its format; raise CheckpointError with one line otherwise."""
+    """Load a checkpoint and check its format and structure; raise CheckpointError with one line otherwise."""
     try:
         state = load(path)
     except Exception as exc:
         raise CheckpointError(f"checkpoint {path} is {_describe(exc)}") from exc
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not an rl_cli checkpoint (no '{FORMAT}' format tag)")
+    check_structure(state, path)
     return state
 
 
@@ -107,6 +134,11 @@ class Resumable:
     path: Path
     state: dict[str, Any]
     buffer: dict[str, Any] | None
+    source_run: Path | None = None  # the run directory the checkpoint belongs to
+
+    @property
+    def step(self) -> int:
+        return int(self.state["counters"]["step"])
 
 
 class Checkpointer:
@@ -132,10 +164,15 @@ class Checkpointer:
         """Write step_<step>.pt (its buffer file first), point last.pt at it, drop the oldest beyond ``keep``."""
         path = self.dir / f"step_{step:010d}.pt"
         with_buffer = buffer_state is not None and self.replay_buffer
-        if with_buffer:
-            save_atomic(buffer_state, self.buffer_path(path))
-        save_atomic({**state, "format": FORMAT, "has_buffer": with_buffer,
-                     "buffer_file": self.buffer_path(path).name if with_buffer else None}, path)
+        try:
+            if with_buffer:
+                save_atomic(buffer_state, self.buffer_path(path))
+            save_atomic({**state, "format": FORMAT, "has_buffer": with_buffer,
+                         "buffer_file": self.buffer_path(path).name if with_buffer else None}, path)
+        except BaseException:  # the older checkpoints and last.pt are untouched; drop the new half
+            if not path.exists():
+                self.buffer_path(path).unlink(missing_ok=True)
+            raise
         _link_atomic(path, self.last_path)
         for old in self.history()[self.keep:]:
             old.unlink(missing_ok=True)
@@ -157,9 +194,17 @@ class Checkpointer:
         found = [(int(m.group(1)), p) for p in self.dir.iterdir() if (m := _STEP_FILE.match(p.name))]
         return [p for _, p in sorted(found, reverse=True)]
 
+    def candidates(self) -> list[Path]:
+        """step_<N>.pt newest first, then last.pt when it is not one of them (step files removed or copied)."""
+        found = self.history()
+        last = self.last_path
+        if last.is_file() and not any(os.path.samefile(last, p) for p in found):
+            found.append(last)
+        return found
+
     def latest_valid(self) -> Resumable | None:
         """Newest checkpoint (and buffer) that loads; warns about each broken newer one. None if there are none."""
-        candidates = self.history()
+        candidates = self.candidates()
         if not candidates:
             return None
         problems = []
@@ -180,23 +225,16 @@ class Checkpointer:
                 buffer = load(buffer_file)
             except Exception as exc:
                 raise CheckpointError(f"replay buffer {buffer_file} is {_describe(exc)}") from exc
-        return Resumable(path, state, buffer)
-
-
-def _copy_logs(source_run: Path, run_dir: Path) -> None:
-    """Continuing another run's checkpoint in a new run dir: bring its CSV logs and TensorBoard events along."""
-    if source_run.resolve() == run_dir.resolve():
-        return
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for name in ("train.csv", "eval.csv"):
-        if (source_run / name).exists():
-            shutil.copyfile(source_run / name, run_dir / name)
-    if (source_run / "tb").is_dir():
-        shutil.copytree(source_run / "tb", run_dir / "tb", dirs_exist_ok=True)
+            if not isinstance(buffer, dict) or "size" not in buffer:
+                raise CheckpointError(f"replay buffer {buffer_file} is damaged: not a replay buffer state")
+        return Resumable(path, state, buffer, source_run=Path(path).parent.parent)
 
 
 def resolve_resume(resume: str | None, run_dir: Path, checkpointer: Checkpointer) -> Resumable | None:
-    """resume=null: fresh; auto: newest valid checkpoint in run_dir or fresh; a run dir or a .pt file: that one."""
+    """resume=null: fresh; auto: newest valid checkpoint in run_dir or fresh; a run dir or a .pt file: that one.
+
+    Only reads: nothing in run_dir is written, so a refused resume leaves the directory as it was.
+    """
     if resume is None:
         return None
     if resume == "auto":
@@ -208,9 +246,5 @@ def resolve_resume(resume: str | None, run_dir: Path, checkpointer: Checkpointer
         found = Checkpointer(target, checkpointer.keep).latest_valid()
         if found is None:
             raise CheckpointError(f"resume={resume}: no checkpoints/step_*.pt in that directory")
-        source_run = target
-    else:
-        found = checkpointer.open(target)
-        source_run = target.parent.parent
-    _copy_logs(source_run, run_dir)
-    return found
+        return found
+    return checkpointer.open(target)

@@ -7,7 +7,7 @@ import dataclasses
 from hydra.errors import HydraException
 from omegaconf.errors import OmegaConfBaseException
 
-from rl_cli.errors import CheckpointError, ConfigError
+from rl_cli.errors import CheckpointError, ConfigError, RunDirError
 
 
 def _chain(exc: BaseException) -> list[BaseException]:
@@ -51,14 +51,24 @@ def _composition_message(text: str) -> str:
     return message
 
 
+def _hydra_hint(chain: list[BaseException]) -> str:
+    """Hydra's own advice on an override (e.g. 'To append to your config use +env.kwargs.foo=1'), kept."""
+    for e in chain:
+        for line in str(e).splitlines():
+            if line.strip().startswith("To append to your config use"):
+                return f" ({line.strip()})"
+    return ""
+
+
 def format_config_error(exc: BaseException) -> str:
     chain = _chain(exc)
     for e in chain:
-        if isinstance(e, ConfigError | CheckpointError):
+        if isinstance(e, ConfigError | CheckpointError | RunDirError):
             return str(e)
     for e in chain:
         key = getattr(e, "full_key", None)
         if isinstance(e, OmegaConfBaseException) and key:
             first = str(e).splitlines()[0].strip()
-            return f"{key}: {first}{_allowed_keys(e)}"
+            allowed = _allowed_keys(e)  # a typed schema: '+key=' would be refused too, so no hint then
+            return f"{key}: {first}{allowed or _hydra_hint(chain)}"
     return _composition_message(str(chain[0]))

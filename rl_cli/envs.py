@@ -6,6 +6,7 @@ while the returned observation is already the first one of the next episode.
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 from collections.abc import Mapping
@@ -21,6 +22,8 @@ from rl_cli.errors import ConfigError
 
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; read when MuJoCo first renders
+# PyOpenGL announces at INFO level on every import that its optional C accelerator is absent: noise, not news.
+logging.getLogger("OpenGL.acceleratesupport").setLevel(logging.WARNING)
 
 
 def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None, max_episode_steps: int | None = None,
@@ -33,8 +36,20 @@ def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None, max_episode_s
         extra["render_mode"] = render_mode
     try:
         env = gym.make(env_id, **extra)
+    except ModuleNotFoundError as exc:
+        module = env_id.split(":", 1)[0] if ":" in env_id else exc.name
+        raise ConfigError(f"env.id={env_id!r}: module {module!r} cannot be imported ({str(exc).split('.')[0]}; "
+                          "is it installed, or on PYTHONPATH?)") from exc
     except gym.error.Error as exc:
-        raise ConfigError(f"env.id={env_id!r} cannot be made: {exc}") from exc
+        first = str(exc).strip().splitlines()[0]
+        raise ConfigError(f"env.id={env_id!r} cannot be made: {first}") from exc
+    except (TypeError, ValueError) as exc:  # the env's constructor refused a keyword or its value
+        first = str(exc).strip().splitlines()[0].split(" was raised from the environment creator")[0]
+        raise ConfigError(f"env.kwargs={dict(kwargs or {})} rejected by {env_id}: {first}") from exc
+    if env.spec is not None and env.spec.max_episode_steps is None and max_episode_steps is None:
+        env.close()
+        raise ConfigError(f"env.id={env_id!r} has no time limit, so an evaluation episode might never end: set "
+                          "env.max_episode_steps")
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):
         env.close()
@@ -49,6 +64,21 @@ def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None, max_episode_s
                           f"got {env.observation_space}")
     ones = np.ones(space.shape, dtype=np.float32)
     return gym.wrappers.RescaleAction(env, -ones, ones)
+
+
+def probe_env(env: gym.Env, env_id: str, kwargs: Mapping[str, Any] | None) -> None:
+    """One reset and one step, so kwargs the env only trips over when it runs fail before any log exists.
+
+    Run on the evaluation env, whose every episode starts from reset(seed=...): the probe changes nothing later.
+    """
+    try:
+        env.reset(seed=0)
+        env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    except Exception as exc:
+        first = (str(exc).strip().splitlines() or [""])[0][:200]
+        what = f"with env.kwargs={dict(kwargs)}" if kwargs else "as configured"
+        raise ConfigError(f"env.id={env_id!r} {what} fails on its first step ({type(exc).__name__}: {first})") \
+            from exc
 
 
 def make_render_env(env_id: str, kwargs: Mapping[str, Any] | None = None, max_episode_steps: int | None = None,

@@ -13,3 +13,14 @@ class CheckpointError(RuntimeError):
 
 class Diverged(RuntimeError):
     """A loss or parameter became non-finite; the message is one line."""
+
+
+class RunDirError(RuntimeError):
+    """The run directory cannot be used as asked (in use, holds another run, cannot be written); one line."""
+
+
+class WriteError(OSError):
+    """A file could not be written (disk full, a size limit, read-only); the message is one complete line."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else "write failed"

@@ -11,6 +11,7 @@ return logged in eval.csv at the checkpoint's step.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -31,8 +32,12 @@ class EvalArgs:
     seed: int | None = None  # first episode's seed; default: the run's eval seed (seed + eval.seed_offset)
     video: bool = False  # also render episode 0 to an mp4 in <run>/eval/
     video_size: int = 480
-    out: str | None = None  # JSON path; default <run>/eval/<checkpoint>_<episodes>ep_seed<seed>.json
+    out: str | None = None  # JSON path; default <run>/eval/<checkpoint>_step<N>_<episodes>ep_seed<seed>.json
     device: str = "cpu"
+
+
+DEVICES = ("cpu", "cuda", "auto")
+SEED_MAX = 2**32 - 1
 
 
 def parse_args(argv: list[str]) -> EvalArgs:
@@ -52,7 +57,37 @@ def parse_args(argv: list[str]) -> EvalArgs:
         raise ConfigError(f"video_size={args.video_size} is not allowed: must be in [16, 2048] pixels")
     if args.run is None and args.checkpoint in ("last", "best"):
         raise ConfigError("run=<run dir> or checkpoint=<file.pt> is required")
+    if args.device not in DEVICES:
+        raise ConfigError(f"device={args.device!r} is not allowed: must be one of {', '.join(DEVICES)}")
+    if args.seed is not None and not 0 <= args.seed <= SEED_MAX:
+        raise ConfigError(f"seed={args.seed} is not allowed: must be an integer in [0, {SEED_MAX}]")
+    if args.out is not None:
+        check_out_path(Path(args.out))
     return args
+
+
+def check_out_path(out: Path) -> None:
+    """out= must name a file that can be written: not a directory, under a directory (made if missing)."""
+    if out.is_dir():
+        raise ConfigError(f"out={out} is a directory: give a file name, e.g. out={out / 'scores.json'}")
+    parent = out.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(f"out={out}: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"out={out}: {parent} is not writable")
+
+
+def _finite_or_none(value: Any) -> Any:
+    """JSON has no NaN or infinity: such a number is written as null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    return value
 
 
 def checkpoint_path(args: EvalArgs) -> tuple[Path, Path]:
@@ -94,8 +129,7 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
     finally:
         env.close()
     step = int(state["counters"]["step"])
-    stem = f"{path.stem}_{args.episodes}ep_seed{seed}"
-    out = Path(args.out) if args.out is not None else run / "eval" / f"{stem}.json"
+    out = Path(args.out) if args.out is not None else run / "eval" / f"{result_stem(path, run, step, args, seed)}.json"
     report: dict[str, Any] = {
         "checkpoint": str(path), "step": step, "env": env_cfg["id"], "algo": config["algo"]["name"],
         "seed": seed, "episodes": args.episodes, "returns": result.returns, "lengths": result.lengths,
@@ -114,20 +148,42 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
         report.update(video=str(video), video_seed=seed, video_return=video_return, video_frames=len(frames))
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(f".{out.name}.partial")
-    partial.write_text(json.dumps(report, indent=2) + "\n")
-    os.replace(partial, out)
+    try:
+        partial.write_text(json.dumps(_finite_or_none(report), indent=2, allow_nan=False) + "\n")
+        os.replace(partial, out)
+    finally:
+        partial.unlink(missing_ok=True)
     return {**report, "json": str(out)}
+
+
+def result_stem(path: Path, run: Path, step: int, args: EvalArgs, seed: int) -> str:
+    """A name that says what was scored: the checkpoint (with its run's name when it is another run's), its step,
+    the episode count and the first seed. Scoring something else never overwrites an earlier result."""
+    owner = path.parent.parent if path.parent.name == "checkpoints" else path.parent
+    prefix = "" if owner.resolve() == Path(run).resolve() else f"{owner.name}_"
+    return f"{prefix}{path.stem}_step{step}_{args.episodes}ep_seed{seed}"
 
 
 def cli(argv: list[str] | None = None) -> None:
     """Console entry for rl-eval."""
     try:
         report = evaluate(parse_args(sys.argv[1:] if argv is None else argv))
+    except KeyboardInterrupt:
+        print("stopped by Ctrl-C; nothing was written", file=sys.stderr)
+        sys.exit(130)
     except Exception as exc:
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
         if isinstance(exc, CheckpointError) or is_config_error(exc):
             print(f"error: {format_config_error(exc)}", file=sys.stderr)
             sys.exit(2)
-        raise
+        if isinstance(exc, OSError):
+            print(f"error: cannot write or read {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+            sys.exit(1)
+        first = (str(exc).strip().splitlines() or [""])[0]
+        print(f"error: unexpected {type(exc).__name__}: {first} (HYDRA_FULL_ERROR=1 shows the traceback)",
+              file=sys.stderr)
+        sys.exit(1)
     print(f"{report['env']} {report['algo']} step {report['step']}: return {report['return_mean']:.2f} "
           f"+- {report['return_std']:.2f} over {report['episodes']} episodes (seeds {report['seed']}..)")
     if report["video"]:

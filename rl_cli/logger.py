@@ -19,6 +19,7 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as hparams_summaries
 from tqdm import tqdm
 
+from rl_cli.rundir import cut_csv
 from rl_cli.schema import flatten
 from rl_cli.video import gif_bytes
 
@@ -55,24 +56,19 @@ def hparams_from_config(config: Mapping[str, Any]) -> dict[str, bool | int | flo
             for key, value in flat.items() if not key.endswith("_target_")}
 
 
-def _truncate_after(path: Path, step: int) -> None:
-    """Keep the header and the rows up to ``step``: a resumed run rewrites what came after its checkpoint."""
-    if not path.exists():
-        return
-    lines = path.read_text().splitlines(keepends=True)
-    kept = lines[:1] + [line for line in lines[1:] if line.strip() and int(line.split(",", 1)[0]) <= step]
-    path.write_text("".join(kept))
-
-
 class CsvLog:
-    """Append-only CSV with a fixed header; flushed after every row so a crash loses nothing written."""
+    """Append-only CSV with a fixed header; flushed after every row so a crash loses nothing written.
+
+    A fresh run (``resume_step`` None) starts the file anew; a resumed one keeps the complete rows up to its
+    checkpoint's step (a torn last row from a kill is cut, never appended to) and continues after them.
+    """
 
     def __init__(self, path: Path, fields: tuple[str, ...], resume_step: int | None = None):
         self.fields = fields
         if resume_step is not None:
-            _truncate_after(path, resume_step)
-        new = not path.exists() or path.stat().st_size == 0
-        self.file: TextIO = open(path, "a", newline="")  # noqa: SIM115 (open for the whole run)
+            cut_csv(path, resume_step)
+        new = resume_step is None or not path.exists() or path.stat().st_size == 0
+        self.file: TextIO = open(path, "w" if new else "a", newline="")  # noqa: SIM115 (open for the whole run)
         self.writer = csv.writer(self.file, lineterminator="\n")
         if new:
             self.writer.writerow(fields)
@@ -125,18 +121,28 @@ class Progress:
 
 
 class RunLogger:
-    """All of a run's logs. With ``resume_step`` it continues them: rows and events after that step are dropped."""
+    """All of a run's logs. With ``resume_step`` it continues them: rows and events after that step are dropped.
+
+    Nothing is touched on disk until ``open()``, which the loop calls once the checkpoint it resumes from has been
+    restored: a checkpoint that does not fit is refused before any log is cut.
+    """
 
     def __init__(self, run_dir: Path, total_steps: int, progress: bool = True, resume_step: int | None = None):
         self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        purge = None if resume_step is None else resume_step + 1
-        self.tb = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=purge)
-        self.train_csv = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS, resume_step)
-        self.eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS, resume_step)
-        self.progress = Progress(total_steps, progress)
+        self.total_steps, self.show_progress, self.resume_step = total_steps, progress, resume_step
         self.last_eval: float | None = None
         self.last_sps: float | None = None
+        self.opened = False
+
+    def open(self) -> RunLogger:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        purge = None if self.resume_step is None else self.resume_step + 1
+        self.train_csv = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS, self.resume_step)
+        self.eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS, self.resume_step)
+        self.tb = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=purge)
+        self.progress = Progress(self.total_steps, self.show_progress)
+        self.opened = True
+        return self
 
     def _scalars(self, step: int, row: Mapping[str, Any]) -> None:
         for key, value in row.items():
@@ -180,6 +186,9 @@ class RunLogger:
         self.eval_csv.file.flush()
 
     def close(self) -> None:
+        if not self.opened:
+            return
+        self.opened = False
         self.progress.close()
         self.tb.close()
         self.train_csv.close()

@@ -7,6 +7,7 @@ checkpoint taken between two steps resumes into exactly the run that would have 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ from torch import Tensor
 from rl_cli.build import Components, LoopSettings
 from rl_cli.checkpoint import Resumable, restore_rng, rng_state
 from rl_cli.envs import restore_vector_env, vector_env_snapshot
-from rl_cli.errors import Diverged
+from rl_cli.errors import CheckpointError, Diverged
 from rl_cli.evaluation import record_episode, run_episodes
 from rl_cli.logger import hparams_from_config
 from rl_cli.signals import GracefulStop, StopRequested
@@ -144,15 +145,20 @@ def checkpoint_state(c: Components, s: LoopSettings, state: LoopState) -> dict[s
 
 
 def restore(c: Components, state: LoopState, resumable: Resumable) -> None:
+    """Load every part of the checkpoint; one that does not fit this run is a CheckpointError naming the file."""
     ckpt = resumable.state
-    c.agent.load_state_dict(ckpt["agent"])
-    c.noise.load_state_dict(ckpt["noise"])
-    c.warmup_rng.bit_generator.state = ckpt["warmup_rng"]
-    restore_vector_env(c.envs, ckpt["envs"])
-    restore_rng(ckpt["rng"])
-    state.load_state_dict(ckpt["loop"])
-    if resumable.buffer is not None:
-        c.buffer.load_state_dict(resumable.buffer)
+    try:
+        c.agent.load_state_dict(ckpt["agent"])
+        c.noise.load_state_dict(ckpt["noise"])
+        c.warmup_rng.bit_generator.state = ckpt["warmup_rng"]
+        restore_vector_env(c.envs, ckpt["envs"])
+        restore_rng(ckpt["rng"])
+        state.load_state_dict(ckpt["loop"])
+        if resumable.buffer is not None:
+            c.buffer.load_state_dict(resumable.buffer)
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        what = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:200]
+        raise CheckpointError(f"checkpoint {resumable.path} does not fit this run ({what})") from exc
 
 
 def _all_finite(c: Components) -> bool:
@@ -171,16 +177,21 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
         restore(c, state, resume)
     else:
         c.agent.obs_normalizer.update(torch.as_tensor(obs))
+    c.logger.open()
     started = log_clock = time.perf_counter()
     log_step, paused = state.step, 0.0
+
+    writing = stop.writes if stop is not None else contextlib.nullcontext
 
     def save_checkpoint() -> str:
         if not _all_finite(c):
             diverge("non-finite network parameters")
-        return str(c.checkpointer.save(checkpoint_state(c, s, state), state.step, c.buffer.state_dict()))
+        with writing():
+            return str(c.checkpointer.save(checkpoint_state(c, s, state), state.step, c.buffer.state_dict()))
 
     def diverge(what: str) -> None:
-        path = c.checkpointer.save_diverged(checkpoint_state(c, s, state))
+        with writing():
+            path = c.checkpointer.save_diverged(checkpoint_state(c, s, state))
         raise Diverged(f"training diverged at step {state.step}: {what}; state saved to {path}")
 
     def evaluate() -> None:
@@ -194,7 +205,8 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
         state.last_eval_step, state.final_return = state.step, result.return_mean
         if result.return_mean > state.best_return:
             state.best_return = result.return_mean
-            c.checkpointer.save_best(checkpoint_state(c, s, state))
+            with writing():
+                c.checkpointer.save_best(checkpoint_state(c, s, state))
         paused += time.perf_counter() - eval_started
 
     while state.step < s.total_steps:

@@ -6,13 +6,14 @@
 Runs are grouped by environment and variant: the algorithm plus any override that differs between the runs
 (seeds aside). Curves show the mean over seeds and a bootstrap confidence band of the mean; the table gives each
 group's final returns (each run's last evaluation) with mean, std, IQM (mean of the middle 50%) and the bootstrap
-confidence interval of the mean.
+confidence interval of the mean. IQM is rliable's: scipy.stats.trim_mean(x, 0.25).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import os
 import sys
 import textwrap
 import warnings
@@ -45,13 +46,11 @@ class Group:
 
 
 def iqm(values: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50% of the values (rliable's IQM), with fractional ends."""
-    x = np.sort(np.asarray(values, dtype=np.float64))
-    n = len(x)
-    low, high = 0.25 * n, 0.75 * n
-    # weight each sorted value by how much of it lies inside [low, high] in rank space
-    weights = np.clip(np.minimum(np.arange(1, n + 1), high) - np.maximum(np.arange(n), low), 0.0, 1.0)
-    return float(np.sum(weights * x) / np.sum(weights))
+    """Interquartile mean exactly as rliable defines it: scipy.stats.trim_mean(x, 0.25), which drops
+    int(0.25 * n) values at each end (none for n < 4, so with 3 seeds it is the plain mean)."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(values, dtype=np.float64), 0.25))
 
 
 def bootstrap_ci(values: np.ndarray, confidence: float, resamples: int, seed: int = 0) -> tuple[float, float]:
@@ -179,15 +178,31 @@ def write_markdown(rows: list[dict[str, object]], notes: list[str], runs: list[R
     path.write_text("\n".join(lines) + "\n")
 
 
+def check_out_dir(out: Path) -> None:
+    """--out must be a directory that exists or can be made, and can be written."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file, not a directory")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(f"--out {out}: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {out}: {parent} is not writable")
+
+
 def report(paths: list[Path], out: Path | None, confidence: float = 0.95, resamples: int = 2000) -> Path:
     """Write curves.png, report.md and report.csv for the runs under paths; returns the output directory."""
     if out is None:
         if len(paths) != 1:
             raise ConfigError("several paths given: pass --out DIR for the report")
         out = Path(paths[0])
+    check_out_dir(out)
     all_runs = find_runs(paths)
-    runs = [r for r in all_runs if r.eval_steps]
-    notes = [f"no evaluation yet, left out: {r.path}" for r in all_runs if not r.eval_steps]
+    notes = [problem for r in all_runs for problem in r.problems]
+    notes += [f"rows of two runs in one eval.csv, left out: {r.path}" for r in all_runs if r.mixed]
+    notes += [f"no evaluation yet, left out: {r.path}" for r in all_runs if not r.eval_steps and not r.mixed]
+    runs = [r for r in all_runs if r.eval_steps and not r.mixed]
     if not runs:
         raise ConfigError(f"{', '.join(map(str, paths))}: no run has an evaluation row yet")
     groups = group_runs(runs)
@@ -223,6 +238,15 @@ def cli(argv: list[str] | None = None) -> None:
         out = report(args.paths, args.out, args.confidence, args.resamples)
     except ConfigError as exc:
         parser.exit(2, f"error: {exc}\n")
+    except KeyboardInterrupt:
+        parser.exit(130, "stopped by Ctrl-C\n")
+    except Exception as exc:
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        if isinstance(exc, OSError):
+            parser.exit(1, f"error: cannot write or read {exc.filename or ''}: {exc.strerror or exc}\n")
+        first = (str(exc).strip().splitlines() or [""])[0]
+        parser.exit(1, f"error: unexpected {type(exc).__name__}: {first} (HYDRA_FULL_ERROR=1 shows the traceback)\n")
     print(f"report: {out / 'report.md'}, {out / 'report.csv'}, {out / 'curves.png'}")
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +17,9 @@ from omegaconf import OmegaConf
 
 from rl_cli.errors import ConfigError
 
-INDEX_FIELDS = ("job", "status", "last_eval_step", "total_steps", "final_return", "overrides", "dir")
+INDEX_FIELDS = ("job", "status", "last_eval_step", "total_steps", "final_return", "overrides", "dir", "error", "log")
+# A sweep job that failed leaves this file in its directory: the one-line error, then the traceback.
+FAILURE_FILE = "error.txt"
 
 
 @dataclass
@@ -27,6 +29,8 @@ class RunRecord:
     overrides: list[str]
     eval_steps: list[int]
     eval_returns: list[float]
+    problems: list[str] = field(default_factory=list)  # rows skipped (torn) and why
+    mixed: bool = False  # steps not increasing: two runs' rows in one file, not to be reported as data
 
     @property
     def algo(self) -> str:
@@ -65,29 +69,76 @@ def is_run_dir(path: Path) -> bool:
     return (path / "eval.csv").is_file() and (path / ".hydra" / "config.yaml").is_file()
 
 
+def _load_yaml(path: Path, kind: type, what: str) -> Any:
+    """A .hydra file as a plain container of the expected kind; ConfigError naming the file otherwise."""
+    try:
+        value = OmegaConf.to_container(OmegaConf.load(path), resolve=False)
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"{path}: cannot be read as {what} ({first[:160]})") from exc
+    if not isinstance(value, kind):
+        raise ConfigError(f"{path}: should hold {what}, holds a {type(value).__name__}")
+    return value
+
+
+def read_config(path: Path) -> tuple[dict[str, Any], list[str]]:
+    """(config, overrides) of a run or job directory; ConfigError naming a malformed file."""
+    config_file = Path(path) / ".hydra" / "config.yaml"
+    config = _load_yaml(config_file, dict, "a config (a mapping)") if config_file.is_file() else {}
+    overrides_file = Path(path) / ".hydra" / "overrides.yaml"
+    overrides = _load_yaml(overrides_file, list, "a list of overrides") if overrides_file.is_file() else []
+    return config, [str(o) for o in overrides]
+
+
+def read_eval_csv(eval_file: Path) -> tuple[list[int], list[float], list[str], bool]:
+    """(steps, returns, problems, mixed) of an eval.csv.
+
+    A torn last row (a kill mid-write: no newline or missing fields) is skipped with a note; a malformed row
+    elsewhere is a ConfigError; steps that do not increase mark the file as mixed (two runs' rows in one file).
+    """
+    text = eval_file.read_text(errors="replace")
+    lines = text.splitlines(keepends=True)
+    rows = list(csv.reader(lines))
+    if not rows or not {"step", "return_mean"} <= set(rows[0]):
+        raise ConfigError(f"{eval_file}: needs the columns step and return_mean (a file rl-train wrote)")
+    header = rows[0]
+    step_at, return_at = header.index("step"), header.index("return_mean")
+    steps: list[int] = []
+    returns: list[float] = []
+    problems: list[str] = []
+    mixed = False
+    for number, (line, row) in enumerate(zip(lines[1:], rows[1:], strict=True), start=2):
+        last = number == len(lines)
+        try:
+            if len(row) != len(header):
+                raise ValueError(f"{len(row)} fields, the header has {len(header)}")
+            step, value = int(row[step_at]), float(row[return_at])
+        except ValueError as exc:
+            if last and (len(row) < len(header) or not line.endswith("\n")):  # cut short by a kill
+                problems.append(f"{eval_file}: torn last row (line {number}) skipped")
+                break
+            raise ConfigError(f"{eval_file}: line {number} is not a complete row ({exc})") from exc
+        if last and not line.endswith("\n"):
+            problems.append(f"{eval_file}: torn last row (line {number}, no newline) skipped")
+            break
+        if steps and step <= steps[-1]:
+            mixed = True
+            problems.append(f"{eval_file}: step {step} at line {number} does not follow step {steps[-1]} "
+                            "(two runs' rows in one file?)")
+            break
+        steps.append(step)
+        returns.append(value)
+    return steps, returns, problems, mixed
+
+
 def read_run(path: Path) -> RunRecord:
     """Load one run directory; ConfigError naming the file when something in it cannot be read."""
     path = Path(path)
-    config_file = path / ".hydra" / "config.yaml"
-    try:
-        config = OmegaConf.to_container(OmegaConf.load(config_file), resolve=False)
-    except Exception as exc:
-        raise ConfigError(f"{config_file}: cannot be read as a config ({type(exc).__name__}: {exc})") from exc
-    overrides_file = path / ".hydra" / "overrides.yaml"
-    overrides = [str(o) for o in OmegaConf.load(overrides_file)] if overrides_file.is_file() else []
-    steps, returns = [], []
-    eval_file = path / "eval.csv"
-    with open(eval_file, newline="") as handle:
-        reader = csv.DictReader(handle)
-        if reader.fieldnames is None or not {"step", "return_mean"} <= set(reader.fieldnames):
-            raise ConfigError(f"{eval_file}: needs the columns step and return_mean (a file rl-train wrote)")
-        for line, row in enumerate(reader, start=2):
-            try:
-                steps.append(int(row["step"]))
-                returns.append(float(row["return_mean"]))
-            except (TypeError, ValueError) as exc:
-                raise ConfigError(f"{eval_file}: line {line} is not a number row ({exc})") from exc
-    return RunRecord(path, config if isinstance(config, dict) else {}, overrides, steps, returns)
+    config, overrides = read_config(path)
+    if not (path / ".hydra" / "config.yaml").is_file():
+        raise ConfigError(f"{path / '.hydra' / 'config.yaml'}: missing")
+    steps, returns, problems, mixed = read_eval_csv(path / "eval.csv")
+    return RunRecord(path, config, overrides, steps, returns, problems, mixed)
 
 
 def find_runs(paths: list[Path]) -> list[RunRecord]:
@@ -108,25 +159,59 @@ def _job_number(path: Path) -> int:
     return int(head) if head.isdigit() else -1
 
 
+def write_failure(job_dir: Path, line: str, details: str) -> Path:
+    """error.txt in a failed job's directory: the one-line error first, then the traceback."""
+    path = Path(job_dir) / FAILURE_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"{line}\n\n{details}")
+    return path
+
+
+def is_job_dir(path: Path) -> bool:
+    return (path / ".hydra" / "config.yaml").is_file() or (path / FAILURE_FILE).is_file()
+
+
+def index_row(path: Path) -> dict[str, Any]:
+    """One job of a sweep as an index row; a failed or unreadable job is a row too, never a missing one."""
+    row: dict[str, Any] = {"job": _job_number(path), "dir": path.name, "status": "no-eval", "last_eval_step": "",
+                           "total_steps": "", "final_return": "", "overrides": "", "error": "", "log": ""}
+    failure = path / FAILURE_FILE
+    try:
+        config, overrides = read_config(path)
+        row.update(overrides=" ".join(overrides), total_steps=config.get("total_steps", ""))
+        if (path / "eval.csv").is_file():
+            run = read_run(path)
+            final = "" if run.final_return is None else repr(run.final_return)
+            row.update(status="mixed" if run.mixed else run.status, last_eval_step=run.last_step, final_return=final)
+    except ConfigError as exc:
+        row.update(status="unreadable", error=str(exc))
+    if failure.is_file():
+        first = failure.read_text(errors="replace").split("\n", 1)[0]
+        row.update(status="failed", error=first, log=f"{path.name}/{FAILURE_FILE}")
+    return row
+
+
+def sweep_rows(sweep_dir: Path) -> list[dict[str, Any]]:
+    sweep_dir = Path(sweep_dir)
+    if not sweep_dir.is_dir():
+        return []
+    jobs = sorted((p for p in sweep_dir.iterdir() if p.is_dir() and is_job_dir(p)), key=_job_number)
+    return [index_row(p) for p in jobs]
+
+
 def write_sweep_index(sweep_dir: Path) -> Path | None:
     """index.csv at the sweep root: one row per job directory with its overrides, status and final return.
 
     Rewritten whole (temp file + rename) each time, so parallel jobs that finish together never mix their rows.
     """
-    sweep_dir = Path(sweep_dir)
-    jobs = sorted((p for p in sweep_dir.iterdir() if p.is_dir() and is_run_dir(p)), key=_job_number) \
-        if sweep_dir.is_dir() else []
-    if not jobs:
+    rows = sweep_rows(sweep_dir)
+    if not rows:
         return None
-    index = sweep_dir / "index.csv"
+    index = Path(sweep_dir) / "index.csv"
     with tempfile.NamedTemporaryFile("w", dir=sweep_dir, prefix=".index.", suffix=".tmp", delete=False,
                                      newline="") as handle:
-        writer = csv.writer(handle, lineterminator="\n")
-        writer.writerow(INDEX_FIELDS)
-        for path in jobs:
-            run = read_run(path)
-            final = "" if run.final_return is None else repr(run.final_return)
-            writer.writerow([_job_number(path), run.status, run.last_step, run.total_steps, final,
-                             " ".join(run.overrides), path.name])
+        writer = csv.DictWriter(handle, fieldnames=INDEX_FIELDS, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
     os.replace(handle.name, index)
     return index

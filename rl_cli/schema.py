@@ -168,17 +168,41 @@ def _check_positive(cfg: DictConfig, key: str) -> None:
     _require(value is not None and value > 0, key, "> 0", value)
 
 
+_DEFAULT_OPTION = {"algo": "td3", "noise": "gaussian", "network": "mlp", "env": "hopper"}
+# numpy's legacy global seed (np.random.seed) takes 0 .. 2**32 - 1; gymnasium's seeds must be >= 0.
+SEED_MAX = 2**32 - 1
+REQUIRED_GROUPS = ("algo", "noise", "network", "env")
+
+
+def _float_leaves(node: Any, prefix: str = "") -> list[tuple[str, float]]:
+    """Every float value in the config with its dotted key (env.kwargs aside: those belong to the env)."""
+    if isinstance(node, dict):
+        out = []
+        for key, value in node.items():
+            full = f"{prefix}.{key}" if prefix else str(key)
+            if full != "env.kwargs":
+                out += _float_leaves(value, full)
+        return out
+    if isinstance(node, list):
+        return [leaf for i, v in enumerate(node) for leaf in _float_leaves(v, f"{prefix}[{i}]")]
+    return [(prefix, node)] if isinstance(node, float) else []
+
+
 def validate(cfg: DictConfig) -> None:
     """Check ranges and consistency of a composed config; raise ConfigError naming the first bad key."""
+    for group in REQUIRED_GROUPS:
+        if group not in cfg or OmegaConf.is_missing(cfg, group) or not isinstance(cfg[group], DictConfig):
+            raise ConfigError(f"{group}: no {group} is selected (was it removed with ~{group}?): choose one, "
+                              f"e.g. {group}={_DEFAULT_OPTION[group]}")
+    plain = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
+    for key, value in _float_leaves({k: v for k, v in plain.items() if k != "hydra"}):
+        _require(math.isfinite(value), key, "a finite number", value)
+    _require(0 <= cfg.seed <= SEED_MAX, "seed", f"an integer in [0, {SEED_MAX}]", cfg.seed)
     algo = cfg.algo
     for key in ("algo.lr_actor", "algo.lr_critic", "algo.batch_size", "algo.buffer_size", "algo.utd",
                 "algo.reward_scale", "algo.obs_norm_clip", "total_steps", "eval.every", "eval.episodes",
                 "checkpoint.every", "log.every", "env.num_envs"):
         _check_positive(cfg, key)
-    for key in ("algo.gamma", "algo.tau", "algo.lr_actor", "algo.lr_critic", "algo.target_noise",
-                "algo.target_noise_clip", "algo.utd", "algo.reward_scale", "noise.sigma"):
-        value = OmegaConf.select(cfg, key)
-        _require(math.isfinite(value), key, "a finite number", value)
     _require(0.0 <= algo.gamma < 1.0, "algo.gamma", "in [0, 1)", algo.gamma)
     _require(0.0 < algo.tau <= 1.0, "algo.tau", "in (0, 1]", algo.tau)
     _require(algo.policy_delay >= 1, "algo.policy_delay", "an integer >= 1", algo.policy_delay)

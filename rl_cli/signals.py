@@ -7,8 +7,9 @@ the two chain instead of replacing each other.
 
 from __future__ import annotations
 
+import contextlib
 import signal
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from types import FrameType
 from typing import Any
 
@@ -27,6 +28,8 @@ class GracefulStop:
     def __init__(self) -> None:
         self.signum: int | None = None
         self.previous: dict[int, Any] = {}
+        self.writing = False  # inside a checkpoint write: a second Ctrl-C waits for it to end
+        self.interrupt_pending = False
 
     @property
     def requested(self) -> bool:
@@ -34,8 +37,22 @@ class GracefulStop:
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         if self.signum == signal.SIGINT and signum == signal.SIGINT:
+            if self.writing:
+                self.interrupt_pending = True  # raised when the write is complete
+                return
             raise KeyboardInterrupt  # second Ctrl-C: stop now
         self.signum = signum
+
+    @contextlib.contextmanager
+    def writes(self) -> Iterator[None]:
+        """A checkpoint write that a second Ctrl-C does not cut: the interrupt comes right after it."""
+        self.writing = True
+        try:
+            yield
+        finally:
+            self.writing = False
+        if self.interrupt_pending:
+            raise KeyboardInterrupt
 
     def install(self) -> GracefulStop:
         for signum in self.WATCHED:

@@ -1,10 +1,15 @@
-"""rl-train: compose the config, validate it, build the components, run the loop, return the final eval return."""
+"""rl-train: compose the config, validate it, build the components, run the loop, return the final eval return.
+
+Order matters for trust: the config is validated before torch loads (fast answers), the run directory is locked
+and checked before anything in it is written, and every resume check happens before a log is copied or cut.
+"""
 
 from __future__ import annotations
 
 import math
 import os
 import sys
+import traceback
 from pathlib import Path
 
 import hydra
@@ -12,43 +17,84 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
+from rl_cli import callbacks
 from rl_cli.config_errors import format_config_error, is_config_error
-from rl_cli.errors import CheckpointError, Diverged
+from rl_cli.errors import CheckpointError, Diverged, RunDirError, WriteError
 from rl_cli.launchers import threads_for_job
 from rl_cli.paths import CONF_DIR
+from rl_cli.rundir import RunDirLock, clean_temp_files, copy_logs, existing_run_files, start_logs_clean
+from rl_cli.runs import FAILURE_FILE, write_failure
 from rl_cli.schema import check_resume_compatible, register_schemas, validate
-from rl_cli.signals import GracefulStop, StopRequested
+from rl_cli.signals import StopRequested
 
 register_schemas()
+
+# Whether the user asked for tracebacks. rl-train itself sets HYDRA_FULL_ERROR=1 (so errors reach it instead of
+# Hydra's multi-line report); the user's own choice travels to sweep jobs in RL_CLI_FULL_ERROR.
+FULL_ERROR_VAR = "RL_CLI_FULL_ERROR"
+
+
+def _show_tracebacks() -> bool:
+    return os.environ.get(FULL_ERROR_VAR, os.environ.get("HYDRA_FULL_ERROR", "0")) == "1"
 
 
 def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
     """Train one run into run_dir (Hydra's output dir by default) and return its final eval return mean."""
-    # torch, gymnasium and TensorBoard load here, after the config is known to be good
+    validate(cfg)  # before torch, gymnasium and TensorBoard load: a bad value answers fast
+    run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
+    print(f"run directory: {run_dir}", flush=True)
+    lock = RunDirLock(run_dir).acquire()
+    try:
+        return _train_locked(cfg, run_dir)
+    finally:
+        lock.release()
+
+
+def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
     from rl_cli.build import build, build_checkpointer
     from rl_cli.checkpoint import resolve_resume
     from rl_cli.loop import train_loop
+    from rl_cli.signals import GracefulStop
 
-    validate(cfg)
-    run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
-    print(f"run directory: {run_dir}", flush=True)
+    clean_temp_files(run_dir)
+    resumable = resolve_resume(cfg.resume, run_dir, build_checkpointer(cfg, run_dir))
+    existing = existing_run_files(run_dir)
+    other_source = resumable is not None and resumable.source_run is not None and \
+        resumable.source_run.resolve() != run_dir.resolve()
+    if resumable is not None:
+        check_resume_compatible(resumable.state["config"], OmegaConf.to_container(cfg, resolve=True,
+                                                                                  enum_to_str=True))
+        if other_source and existing:
+            raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): continue "
+                              f"{resumable.source_run} into a new hydra.run.dir, or pass resume=auto to continue "
+                              "the run that is there")
+    elif existing and cfg.resume != "auto":
+        raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): pass resume=auto "
+                          "to continue it, or give another hydra.run.dir")
     if cfg.threads is None:
         threads, why = threads_for_job(_sweep_launcher())
         if threads is not None:
             cfg.threads = threads
             print(f"torch threads: {threads} ({why})", flush=True)
-    resumable = resolve_resume(cfg.resume, run_dir, build_checkpointer(cfg, run_dir))
+    # in memory only: an env, kwargs or buffer size that fails here leaves the run directory as it was
+    components, settings = build(cfg, run_dir, resumable)
+    # every check has passed: from here on the run directory is this run's to write
+    _save_hydra_files(cfg, run_dir)
+    (run_dir / FAILURE_FILE).unlink(missing_ok=True)
+    if resumable is None and existing:
+        print(f"resume=auto: no checkpoint in {run_dir / 'checkpoints'}: starting from step 0, and its old logs "
+              f"({', '.join(existing)}) start clean", flush=True)
+        start_logs_clean(run_dir)
     if resumable is not None:
-        check_resume_compatible(resumable.state["config"], OmegaConf.to_container(cfg, resolve=True,
-                                                                                  enum_to_str=True))
-        print(f"resuming from {resumable.path} at step {resumable.state['counters']['step']}", flush=True)
+        if other_source:
+            copy_logs(resumable.source_run, run_dir)
+        print(f"resuming from {resumable.path} at step {resumable.step}", flush=True)
         if resumable.buffer is None:
             print("warning: that checkpoint holds no replay buffer: the resumed run starts with an empty one "
                   "and is not the run that would have happened", file=sys.stderr)
     if not cfg.checkpoint.replay_buffer:
         print("warning: checkpoint.replay_buffer=false: a resume from these checkpoints will be inexact",
               file=sys.stderr)
-    components, settings = build(cfg, run_dir, None if resumable is None else resumable.state["loop"]["step"])
     stop = GracefulStop().install()
     try:
         final_return = train_loop(components, settings, resumable, stop)
@@ -62,51 +108,136 @@ def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
     return final_return if math.isfinite(final_return) else float("-inf")
 
 
+def _save_hydra_files(cfg: DictConfig, run_dir: Path) -> None:
+    """.hydra/config.yaml, hydra.yaml and overrides.yaml, written by rl-train (hydra.output_subdir is null) only
+    once the run directory is known to be this run's, so a refused start never replaces another run's record."""
+    if not HydraConfig.initialized():
+        return
+    hydra_cfg = HydraConfig.instance().cfg
+    folder = run_dir / ".hydra"
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, node in (("config.yaml", cfg), ("hydra.yaml", hydra_cfg),
+                       ("overrides.yaml", hydra_cfg.hydra.overrides.task)):
+        partial = folder / f".{name}.tmp"
+        OmegaConf.save(node, partial)
+        os.replace(partial, folder / name)
+
+
 def _sweep_launcher() -> DictConfig | None:
     """The launcher node when this job is part of a multirun (it decides how many cores the job may use)."""
-    if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+    if _in_multirun():
         return HydraConfig.get().launcher
     return None
 
 
-_SHOW_FULL_ERRORS = os.environ.get("HYDRA_FULL_ERROR") == "1"
+def _in_multirun() -> bool:
+    return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+
+
+def _os_error_line(exc: OSError) -> str:
+    where = f"{exc.filename}: " if exc.filename else ""
+    return f"cannot write or read {where}{exc.strerror or exc}"
+
+
+def failure(exc: BaseException) -> tuple[int, str]:
+    """(exit code, one line) for any failure.
+
+    0 done, 1 unexpected or system failure (and a sweep with failed jobs), 2 bad config, checkpoint or run dir,
+    3 training diverged, 128 + signal stopped by a signal after a checkpoint.
+    """
+    if isinstance(exc, StopRequested):
+        return 128 + exc.signum, str(exc)
+    if isinstance(exc, KeyboardInterrupt):
+        return 130, "stopped by a second Ctrl-C; the checkpoints already written are complete (resume=auto)"
+    if isinstance(exc, Diverged):
+        return 3, f"error: {exc}"
+    if isinstance(exc, CheckpointError | RunDirError) or is_config_error(exc):
+        return 2, f"error: {format_config_error(exc)}"
+    if isinstance(exc, WriteError):
+        return 1, f"error: {exc}"
+    if isinstance(exc, OSError):
+        return 1, f"error: {_os_error_line(exc)}"
+    if isinstance(exc, MemoryError):
+        return 1, "error: out of memory (a smaller algo.buffer_size or algo.batch_size needs less)"
+    text = str(exc).strip().splitlines()
+    return 1, (f"error: unexpected {type(exc).__name__}: {text[0] if text else ''} "
+               "(HYDRA_FULL_ERROR=1 shows the traceback)")
+
+
+class FailedJob:
+    """What a failed sweep job returns instead of raising, so the sweep goes on. It is no number: Optuna's
+    sweeper then records the trial as failed (max_failure_rate lets the study continue)."""
+
+    def __init__(self, line: str):
+        self.line = line
+
+    def __float__(self) -> float:
+        raise ValueError(self.line)
+
+    def __str__(self) -> str:
+        return f"job failed ({self.line})"
+
+
+def _record_job_failure(cfg: DictConfig, exc: BaseException) -> FailedJob:
+    """A failed sweep job: one line on stderr, error.txt in its directory for the index, and a FailedJob for the
+    sweeper, so the other jobs still run."""
+    _, line = failure(exc)
+    if _show_tracebacks():
+        traceback.print_exception(exc, file=sys.stderr)
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    where = ""
+    try:
+        if not (run_dir / ".hydra" / "config.yaml").exists():
+            _save_hydra_files(cfg, run_dir)  # so the index can show the job's overrides
+        path = write_failure(run_dir, line, "".join(traceback.format_exception(exc)))
+        where = f" (details: {path})"
+    except OSError:
+        pass
+    print(f"{line} [job {HydraConfig.get().job.num}]{where}", file=sys.stderr, flush=True)
+    return FailedJob(line)
 
 
 def _exit_for(exc: BaseException) -> None:
-    """Expected failures become one line on stderr and an exit code; HYDRA_FULL_ERROR=1 keeps the traceback.
-
-    2: bad config or checkpoint, 3: training diverged, 128 + signal: stopped by a signal after a checkpoint.
-    """
-    if isinstance(exc, StopRequested):
-        print(str(exc), file=sys.stderr, flush=True)
-        sys.exit(128 + exc.signum)
-    if _SHOW_FULL_ERRORS:
-        raise exc
-    if isinstance(exc, Diverged):
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(3)
-    if isinstance(exc, CheckpointError) or is_config_error(exc):
-        print(f"error: {format_config_error(exc)}", file=sys.stderr)
-        sys.exit(2)
-    raise exc
+    """One line on stderr (the traceback first when asked for) and the failure's exit code."""
+    code, line = failure(exc)
+    if _show_tracebacks():
+        traceback.print_exception(exc, file=sys.stderr)
+    print(line, file=sys.stderr, flush=True)
+    sys.exit(code)
 
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="train")
-def hydra_main(cfg: DictConfig) -> float:
+def hydra_main(cfg: DictConfig) -> float | FailedJob:
+    if not _in_multirun():
+        try:
+            return train(cfg)
+        except BaseException as exc:  # exit here, before Hydra adds its own "Error executing job" report
+            if isinstance(exc, SystemExit):
+                raise
+            _exit_for(exc)
     try:
         return train(cfg)
-    except Exception as exc:  # exits before Hydra adds its own multi-line report
-        _exit_for(exc)
-        raise
+    except StopRequested:
+        raise  # a signal stops the whole sweep, as the user asked (SystemExit: submitit's requeue protocol)
+    except Exception as exc:
+        return _record_job_failure(cfg, exc)
 
 
 def cli() -> None:
     """Console entry for rl-train."""
+    os.environ.setdefault(FULL_ERROR_VAR, "1" if os.environ.get("HYDRA_FULL_ERROR") == "1" else "0")
     os.environ["HYDRA_FULL_ERROR"] = "1"  # composition errors reach us instead of Hydra's multi-line report
     try:
         hydra_main()
-    except Exception as exc:
+    except SystemExit:
+        raise
+    except BaseException as exc:
         _exit_for(exc)
+    summary = callbacks.take_sweep_summary()
+    if summary is not None:
+        print(summary.text(), flush=True)
+        if summary.failed:
+            sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -35,6 +38,35 @@ def run_cli(args: Sequence[str], cwd: Path, env: dict[str, str] | None = None,
     full_env = {**base, **(env or {})}
     return subprocess.run([str(exe), *args], cwd=cwd, env=full_env, capture_output=True, text=True,
                           timeout=timeout)
+
+
+@dataclass
+class CliResult:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def run_in_process(entry: Callable[[], None], prog: str, args: Sequence[str]) -> CliResult:
+    """A console entry point (rl_cli.train.cli, ...) run in this process with argv set: the same code path as the
+    installed command, without a new interpreter and torch import per case. The environment is restored after."""
+    saved_argv, saved_env = sys.argv, dict(os.environ)
+    os.environ.pop("HYDRA_FULL_ERROR", None)
+    os.environ.pop("RL_CLI_FULL_ERROR", None)
+    out, err = io.StringIO(), io.StringIO()
+    code = 0
+    sys.argv = [prog, *args]
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                entry()
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        sys.argv = saved_argv
+        os.environ.clear()
+        os.environ.update(saved_env)
+    return CliResult(code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(autouse=True)

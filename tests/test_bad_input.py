@@ -1,11 +1,17 @@
 """Bad input through the real CLI: a non-zero exit, one line naming the key or file and what is allowed, no
-traceback (unless HYDRA_FULL_ERROR=1), and nothing half-written."""
+traceback (unless HYDRA_FULL_ERROR=1), and nothing half-written.
+
+The table runs rl-train's console entry in this process (the same code path without a new interpreter per case);
+a few cases also run as a real subprocess, where the exit code and the stderr stream are the process's own.
+"""
 
 from __future__ import annotations
 
 import pytest
 
-from .conftest import REPO, TINY, run_cli
+from rl_cli.train import cli
+
+from .conftest import REPO, TINY, run_cli, run_in_process
 
 CASES = [
     # (overrides, text the one line must contain)
@@ -48,16 +54,30 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("args,needle", CASES, ids=[" ".join(a) for a, _ in CASES])
-def test_bad_input_fails_with_one_clear_line(args, needle, tmp_path):
-    run = tmp_path / "run"
-    result = run_cli([*TINY, *args, f"hydra.run.dir={run}"], cwd=tmp_path, env={"PYTHONPATH": str(REPO)})
+def check_one_line(result, needle: str, run) -> None:
     assert result.returncode != 0
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith("error: ") and needle in lines[0], lines[0]
-    assert "Traceback" not in result.stdout
+    assert "Traceback" not in result.stderr + result.stdout
     assert not (run / "checkpoints").exists()
+    assert not (run / ".hydra").exists()  # a refused run leaves no record of itself
+
+
+@pytest.mark.parametrize("args,needle", CASES, ids=[" ".join(a) for a, _ in CASES])
+def test_bad_input_fails_with_one_clear_line(args, needle, tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO))  # tests.unbounded_env
+    run = tmp_path / "run"
+    check_one_line(run_in_process(cli, "rl-train", [*TINY, *args, f"hydra.run.dir={run}"]), needle, run)
+
+
+@pytest.mark.parametrize("index", [0, 10, 21, 25])
+def test_bad_input_in_a_real_process(index, tmp_path):
+    args, needle = CASES[index]
+    run = tmp_path / "run"
+    result = run_cli([*TINY, *args, f"hydra.run.dir={run}"], cwd=tmp_path, env={"PYTHONPATH": str(REPO)})
+    assert result.returncode == 2
+    check_one_line(result, needle, run)
 
 
 def test_full_error_shows_the_traceback(tmp_path):

@@ -32,13 +32,15 @@ def cheetah_run(tmp_path_factory) -> Path:
     result = run_cli([*CHEETAH, "eval.record_video=true", "eval.video_size=64", f"hydra.run.dir={run_dir}"],
                      cwd=run_dir.parent)
     assert result.returncode == 0, result.stderr[-2000:]
+    # the console carries rl_cli's own lines and real warnings only, not PyOpenGL's INFO about its accelerator
+    assert "OpenGL_accelerate" not in result.stdout + result.stderr
     return run_dir
 
 
 def test_rl_eval_reproduces_the_runs_final_evaluation(cheetah_run):
     result = rl_eval(f"run={cheetah_run}", "episodes=2")  # TINY evaluates 2 episodes, from the run's eval seed
     assert result.returncode == 0, result.stderr
-    report = json.loads((cheetah_run / "eval" / "last_2ep_seed10000.json").read_text())
+    report = json.loads((cheetah_run / "eval" / "last_step400_2ep_seed10000.json").read_text())
     assert report["step"] == 400 and report["env"] == "HalfCheetah-v5" and report["algo"] == "td3"
     assert report["lengths"] == [50, 50]
     assert report["return_mean"] == pytest.approx(np.mean(report["returns"]))

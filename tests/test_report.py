@@ -37,10 +37,15 @@ def make_run(path: Path, algo: str, env: str, seed: int, steps: list[int], retur
     return path
 
 
-def test_iqm_is_the_mean_of_the_middle_half():
-    assert iqm(np.arange(1, 9)) == pytest.approx(4.5) == pytest.approx(trim_mean(np.arange(1, 9), 0.25))
-    # n = 5: ranks 1.25..3.75 -> 0.75 of the 2nd, all of the 3rd, 0.75 of the 4th value; the outlier is ignored
-    assert iqm(np.array([100.0, 1, 3, 2, 4])) == pytest.approx((0.75 * 2 + 3 + 0.75 * 4) / 2.5)
+def test_iqm_is_rliables_trimmed_mean():
+    # n = 8: int(0.25 * 8) = 2 values dropped at each end -> mean of 3, 4, 5, 6
+    assert iqm(np.arange(1, 9)) == pytest.approx(4.5)
+    # n = 5: one value dropped at each end (the outlier 100 and the 1) -> mean of 2, 3, 4
+    assert iqm(np.array([100.0, 1, 3, 2, 4])) == pytest.approx(3.0)
+    # n = 3: int(0.75) = 0 dropped, so with three seeds the IQM is the plain mean, as in rliable
+    assert iqm(np.array([10.0, 20, 90])) == pytest.approx(40.0)
+    values = np.random.default_rng(1).normal(size=11)
+    assert iqm(values) == pytest.approx(trim_mean(values, 0.25))
     assert iqm(np.array([5.0])) == 5.0
 
 

@@ -20,6 +20,7 @@ from tensorboard.backend.event_processing.event_file_loader import EventFileLoad
 from tensorboard.plugins.hparams import plugin_data_pb2
 
 from rl_cli.launchers import threads_for_job
+from rl_cli.paths import CONF_DIR
 from rl_cli.runs import read_run
 from rl_cli.schema import JOB_DIRNAME_MAX, job_dirname
 
@@ -44,21 +45,45 @@ def _job_dirs(sweep: Path) -> list[Path]:
                   key=lambda p: int(p.name.split("_", 1)[0]))
 
 
+def assert_failed_jobs_recorded(sweep: Path, result: subprocess.CompletedProcess, failed: dict[str, str],
+                                finished: int) -> list[dict[str, str]]:
+    """The sweep ran every job, exited 1, summed up, and index.csv names each failed job, its error and its log."""
+    assert result.returncode == 1, result.stderr[-3000:]
+    index = _rows(sweep / "index.csv")
+    by_status = {status: [row for row in index if row["status"] == status] for status in ("failed", "finished")}
+    assert len(by_status["finished"]) == finished, index
+    assert {row["job"]: row["error"] for row in by_status["failed"]}.keys() == failed.keys(), index
+    for row in by_status["failed"]:
+        assert row["error"].startswith("error: ") and failed[row["job"]] in row["error"], row
+        log = (sweep / row["log"]).read_text()
+        assert log.splitlines()[0] == row["error"] and "Traceback" in log  # details kept in the file
+    output = result.stdout + result.stderr
+    assert f"sweep: {len(index)} jobs: {len(failed)} failed, {finished} finished; index: {sweep / 'index.csv'}" \
+        in output, output[-3000:]
+    assert "Traceback" not in output and "Error executing job" not in output
+    return index
+
+
 @pytest.fixture(scope="module")
 def joblib_sweep(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     root = tmp_path_factory.mktemp("joblib")
-    result = run_cli(["-m", "hydra/launcher=parallel", "hydra.launcher.n_jobs=2", "algo=td3,ddpg", "seed=0,1",
+    # seed=-1 fails in two of the six jobs: the other four must still run, in parallel
+    result = run_cli(["-m", "hydra/launcher=parallel", "hydra.launcher.n_jobs=2", "algo=td3,ddpg", "seed=0,1,-1",
                       *SWEEP_TINY], cwd=root)
-    assert result.returncode == 0, result.stderr[-3000:]
     return _sweep_dir(root), result
+
+
+def test_joblib_sweep_records_failed_jobs_and_runs_the_rest(joblib_sweep):
+    sweep, result = joblib_sweep
+    assert_failed_jobs_recorded(sweep, result, {"2": "seed=-1 is not allowed", "5": "seed=-1 is not allowed"}, 4)
 
 
 def test_joblib_sweep_gives_readable_run_dirs_and_an_index(joblib_sweep):
     sweep, _ = joblib_sweep
     jobs = _job_dirs(sweep)
     assert len(jobs) == 4
-    index = _rows(sweep / "index.csv")
-    assert [row["job"] for row in index] == ["0", "1", "2", "3"]
+    index = [row for row in _rows(sweep / "index.csv") if row["status"] != "failed"]
+    assert [row["job"] for row in index] == ["0", "1", "3", "4"]
     combos = set()
     for row, job in zip(index, jobs, strict=True):
         overrides = row["overrides"].split()
@@ -151,12 +176,13 @@ def test_ray_launcher_against_a_local_ray_cluster_on_loopback(tmp_path, joblib_s
         # Ray workers run in the cluster's own working directory: a sweep dir they all see must be absolute
         result = subprocess.run([str(RL_TRAIN), "-m", "hydra/launcher=ray_cluster",
                                  f"hydra.launcher.ray.init.address=127.0.0.1:{port}",
-                                 f"hydra.sweep.dir={tmp_path / 'sweep'}", "algo=td3", "seed=0,1", *SWEEP_TINY],
+                                 f"hydra.sweep.dir={tmp_path / 'sweep'}", "algo=td3", "seed=0,1",
+                                 "algo.tau=0.005,1.5", *SWEEP_TINY],
                                 cwd=tmp_path, capture_output=True, text=True, env=env, timeout=300)
     finally:
         subprocess.run([ray, "stop", "--force"], capture_output=True, env=env, timeout=120)
-    assert result.returncode == 0, result.stderr[-3000:]
     assert "Connected to Ray cluster" in result.stderr
+    assert_failed_jobs_recorded(tmp_path / "sweep", result, {"1": "algo.tau=1.5", "3": "algo.tau=1.5"}, 2)
     jobs = _job_dirs(tmp_path / "sweep")
     assert len(jobs) == 2
     # the same seed and thread count give the same run whichever launcher ran it
@@ -167,7 +193,7 @@ def test_ray_launcher_against_a_local_ray_cluster_on_loopback(tmp_path, joblib_s
 
 
 def test_submitit_local_requeues_a_preempted_job_which_resumes(tmp_path):
-    args = ["-m", "hydra/launcher=submitit", "resume=auto", "env=pendulum", "total_steps=3000",
+    args = ["-m", "hydra/launcher=submitit", "resume=auto", "env=pendulum", "algo.gamma=0.99,1.5", "total_steps=3000",
             "learning_starts=200", "algo.batch_size=64", "eval.every=1000", "eval.episodes=2", "log.every=500",
             "checkpoint.every=1000", "log.progress=false"]
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
@@ -187,8 +213,9 @@ def test_submitit_local_requeues_a_preempted_job_which_resumes(tmp_path):
     finally:
         if launcher.poll() is None:
             launcher.kill()
-    assert launcher.returncode == 0, output[-3000:]
     sweep = _sweep_dir(tmp_path)
+    completed = subprocess.CompletedProcess(args, launcher.returncode, output, "")
+    assert_failed_jobs_recorded(sweep, completed, {"1": "algo.gamma=1.5 is not allowed"}, 1)
     (job,) = _job_dirs(sweep)
     log = "".join(p.read_text() for p in sweep.glob(".submitit/*/*_log.*"))
     assert "this job is preempted" in log and "Requeued job" in log, log[-3000:]
@@ -216,6 +243,45 @@ def test_optuna_search_maximises_the_returned_eval_return(tmp_path):
         assert 0.001 <= algo["tau"] <= 0.02 and 0.05 <= algo["target_noise"] <= 0.4
         assert algo["batch_size"] in (128, 256, 512)
     assert len({r.config["algo"]["lr_actor"] for r in runs}) == 3  # the sampler proposed different trials
+
+
+GRID_WITH_A_FAILING_TRIAL = """\
+# @package _global_
+# the td3_optuna preset's sweeper settings with a grid over two batch sizes, so the failing trial is certain:
+# batch 100000 fails validation (learning_starts must cover one batch)
+defaults:
+  - override /hydra/sweeper: optuna
+  - override /hydra/sweeper/sampler: grid
+hydra:
+  sweeper:
+    direction: maximize
+    n_trials: 2
+    max_failure_rate: 1.0
+    params:
+      algo.batch_size: choice(64, 100000)
+"""
+
+
+def test_optuna_records_a_failed_trial_and_the_study_goes_on(tmp_path):
+    preset = yaml.safe_load((CONF_DIR / "hparams_search" / "td3_optuna.yaml").read_text())
+    assert preset["hydra"]["sweeper"]["max_failure_rate"] == 1.0  # what lets a study outlive a failed trial
+    (tmp_path / "conf" / "hparams_search").mkdir(parents=True)
+    (tmp_path / "conf" / "hparams_search" / "grid_fail.yaml").write_text(GRID_WITH_A_FAILING_TRIAL)
+    tiny = [o for o in SWEEP_TINY if not o.startswith("algo.batch_size=")]  # the sweeper sets it
+    result = run_cli(["--config-dir", str(tmp_path / "conf"), "-m", "hparams_search=grid_fail", *tiny], cwd=tmp_path)
+    sweep = _sweep_dir(tmp_path)
+    failed_job = next(row["job"] for row in _rows(sweep / "index.csv") if "batch_size=100000" in row["overrides"])
+    index = assert_failed_jobs_recorded(sweep, result, {failed_job: "learning_starts"}, 1)
+    best = yaml.safe_load((sweep / "optimization_results.yaml").read_text())
+    finished = next(row for row in index if row["status"] == "finished")
+    assert best["best_params"] == {"algo.batch_size": 64}
+    assert best["best_value"] == pytest.approx(float(finished["final_return"]))
+
+
+def test_a_sequential_sweep_runs_every_job_after_a_failed_one(tmp_path):
+    result = run_cli(["-m", "algo.tau=1.5,0.005", "seed=0,-1", *SWEEP_TINY], cwd=tmp_path)
+    sweep = _sweep_dir(tmp_path)
+    assert_failed_jobs_recorded(sweep, result, {"0": "algo.tau=1.5", "1": "seed=-1", "3": "seed=-1"}, 1)
 
 
 def test_job_dirname_stays_short_flat_and_unique():

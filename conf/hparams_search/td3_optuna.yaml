@@ -13,6 +13,7 @@ hydra:
     storage: null          # in memory; e.g. sqlite:///optuna.db to share or continue a study
     n_trials: 20
     n_jobs: 1              # trials launched together (with a parallel launcher)
+    max_failure_rate: 1.0  # a failed trial is recorded as failed (index.csv) and the study goes on
     sampler:
       seed: ${seed}
     params:

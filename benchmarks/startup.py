@@ -1,0 +1,53 @@
+"""How fast rl-train answers an invalid override, against `python -c "import torch"` on the same machine.
+
+Both commands alternate in one invocation (the host's noise hits both alike); prints the medians and the ratio.
+The goal (issue 12): the invalid override answers in under 0.6x the time torch alone takes to import.
+
+    python benchmarks/startup.py [--repeats 9]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+
+
+def wall(command: list[str]) -> float:
+    start = time.perf_counter()
+    subprocess.run(command, capture_output=True, check=False)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--repeats", type=int, default=9)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        cases = {
+            "import torch": [sys.executable, "-c", "import torch"],
+            "rl-train algo.tau=1.5": [str(BIN / "rl-train"), "algo.tau=1.5", f"hydra.run.dir={tmp}/run"],
+            "rl-train seed=-1": [str(BIN / "rl-train"), "seed=-1", f"hydra.run.dir={tmp}/run"],
+            "rl-train algo=nope": [str(BIN / "rl-train"), "algo=nope", f"hydra.run.dir={tmp}/run"],
+        }
+        for command in cases.values():  # warm the page cache
+            wall(command)
+        times: dict[str, list[float]] = {name: [] for name in cases}
+        for _ in range(args.repeats):
+            for name, command in cases.items():
+                times[name].append(wall(command))
+    torch_median = statistics.median(times["import torch"])
+    print(f"{'command':28s} {'median s':>9s} {'min s':>7s} {'x import torch':>15s}")
+    for name, values in times.items():
+        median = statistics.median(values)
+        print(f"{name:28s} {median:9.3f} {min(values):7.3f} {median / torch_median:15.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,156 @@
+"""The run directory: one run per directory, one process at a time, and logs made consistent before writing.
+
+rl-train takes an exclusive ``flock`` on ``<run dir>/.rl_cli.lock`` before it reads or writes anything else there.
+The kernel drops the lock when its process dies (even by SIGKILL), so a crash never leaves a lock that blocks the
+next start; the PID kept in the file only names the owner in messages. No torch or TensorBoard here: these checks
+run before the heavy imports.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import errno
+import fcntl
+import os
+import re
+import shutil
+import sys
+from pathlib import Path
+
+from rl_cli.errors import RunDirError
+
+LOCK_NAME = ".rl_cli.lock"
+LOG_FILES = ("train.csv", "eval.csv")
+_TEMP = re.compile(r"^\..+\.(tmp|partial)(\.mp4)?$")
+_BUFFER_FILE = re.compile(r"^(step_\d+)\.buffer\.pt$")
+
+
+class RunDirLock:
+    """Exclusive lock on a run directory for the lifetime of one rl-train process."""
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / LOCK_NAME
+        self.fd: int | None = None
+
+    def acquire(self) -> RunDirLock:
+        make_dir(self.run_dir, "hydra.run.dir")
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise RunDirError(f"hydra.run.dir={self.run_dir}: cannot write there ({exc.strerror})") from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise RunDirError(f"hydra.run.dir={self.run_dir} is in use by another rl-train (pid {owner}): wait for "
+                              "it to end, or give another hydra.run.dir") from None
+        except OSError as exc:  # a filesystem without locks (some network mounts): go on unprotected
+            if exc.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):
+                raise
+            print(f"warning: {self.run_dir} does not support file locks: nothing stops a second rl-train "
+                  "from writing there at the same time", file=sys.stderr)
+        stale = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        if stale and stale != str(os.getpid()):
+            print(f"note: a previous rl-train (pid {stale}) ended without releasing {self.run_dir}; taking over",
+                  flush=True)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self.fd = fd
+        return self
+
+    def release(self) -> None:
+        """Clear the PID (a clean end leaves no owner to report) and drop the lock."""
+        if self.fd is None:
+            return
+        with contextlib.suppress(OSError):
+            os.ftruncate(self.fd, 0)
+        os.close(self.fd)  # closing drops the flock
+        self.fd = None
+
+
+def make_dir(path: Path, key: str) -> None:
+    """mkdir -p with one line naming the key and the reason when it cannot be made."""
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except FileExistsError as exc:
+        raise RunDirError(f"{key}={path}: a file is in the way ({exc.filename} is not a directory)") from exc
+    except OSError as exc:
+        raise RunDirError(f"{key}={path}: cannot create it ({exc.strerror})") from exc
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise RunDirError(f"{key}={path}: not writable")
+
+
+def _orphan_buffer(path: Path) -> bool:
+    """A buffer file written for a checkpoint that never followed (a kill between the two writes): its step file
+    is missing and it is newer than last.pt. One older than last.pt may still be the buffer last.pt names."""
+    match = _BUFFER_FILE.match(path.name)
+    if match is None or (path.parent / f"{match.group(1)}.pt").exists():
+        return False
+    last = path.parent / "last.pt"
+    return not last.exists() or path.stat().st_mtime_ns > last.stat().st_mtime_ns
+
+
+def clean_temp_files(run_dir: Path) -> list[Path]:
+    """Remove what a killed process left half-written: temp files, and buffer files whose checkpoint is missing."""
+    removed = []
+    for folder in (run_dir, run_dir / "checkpoints", run_dir / "eval"):
+        if not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            if path.is_file() and (_TEMP.match(path.name) or _orphan_buffer(path)):
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
+
+
+def existing_run_files(run_dir: Path) -> list[str]:
+    """What in run_dir belongs to a run that already started there (logs, TensorBoard events, checkpoints)."""
+    found = [name for name in LOG_FILES if (run_dir / name).is_file() and (run_dir / name).stat().st_size > 0]
+    if any((run_dir / "tb").glob("events.out.tfevents.*")):
+        found.append("tb/")
+    found += [f"checkpoints/{p.name}" for p in sorted((run_dir / "checkpoints").glob("*.pt"))][:3]
+    return found
+
+
+def start_logs_clean(run_dir: Path) -> None:
+    """Remove the logs, TensorBoard events and best/diverged checkpoints of a run that starts over from step 0."""
+    for name in (*LOG_FILES, "checkpoints/best.pt", "checkpoints/diverged.pt"):
+        (run_dir / name).unlink(missing_ok=True)
+    shutil.rmtree(run_dir / "tb", ignore_errors=True)
+
+
+def copy_logs(source_run: Path, run_dir: Path) -> None:
+    """Continuing another run's checkpoint in a new run dir: bring its CSV logs and TensorBoard events along."""
+    for name in LOG_FILES:
+        if (source_run / name).exists():
+            shutil.copyfile(source_run / name, run_dir / name)
+    if (source_run / "tb").is_dir():
+        shutil.copytree(source_run / "tb", run_dir / "tb", dirs_exist_ok=True)
+
+
+def cut_csv(path: Path, step: int) -> int:
+    """Keep the header and the complete rows up to ``step``; returns how many lines were dropped.
+
+    A row is complete when it ends in a newline, has the header's number of fields and a whole-number step. The
+    file is cut at the first row that is not (a torn write, garbage), so nothing is ever appended after one.
+    """
+    if not path.exists():
+        return 0
+    text = path.read_text(errors="replace")
+    lines = text.splitlines(keepends=True)
+    if not lines or not lines[0].endswith("\n"):
+        path.write_text("")
+        return len(lines)
+    width = len(next(csv.reader([lines[0]])))
+    kept = [lines[0]]
+    for line in lines[1:]:
+        fields = next(csv.reader([line]), [])
+        if not line.endswith("\n") or len(fields) != width or not fields[0].isdigit() or int(fields[0]) > step:
+            break
+        kept.append(line)
+    if len(kept) != len(lines):
+        path.write_text("".join(kept))
+    return len(lines) - len(kept)

@@ -1,0 +1,471 @@
+"""What a user can trust: one run per directory, resume that never destroys, results that never overwrite each
+other, and one line for every failure, through the real CLIs (in this process where a case is only a parse and a
+check, as a subprocess where the process itself matters: exit codes, signals, locks, file-size limits)."""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from rl_cli import evaluate as rl_eval_module
+from rl_cli import report as rl_report_module
+from rl_cli import train as rl_train_module
+from rl_cli.checkpoint import FORMAT, load
+from rl_cli.rundir import LOCK_NAME, cut_csv
+
+from .conftest import REPO, TINY, run_cli, run_in_process
+
+RL_EVAL = Path(sys.executable).parent / "rl-eval"
+
+
+def rl_train(*args: str):
+    return run_in_process(rl_train_module.cli, "rl-train", args)
+
+
+def rl_eval(*args: str):
+    return run_in_process(lambda: rl_eval_module.cli(), "rl-eval", args)
+
+
+def rl_report(*args: str):
+    return run_in_process(lambda: rl_report_module.cli(), "rl-report", args)
+
+
+def one_error_line(result, needle: str, code: int | None = None) -> str:
+    """The failure is a non-zero exit and exactly one line on stderr that starts with 'error: '."""
+    assert result.returncode != 0, result.stdout[-2000:]
+    if code is not None:
+        assert result.returncode == code, (result.returncode, result.stderr)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: ") and needle in lines[0], lines[0]
+    assert "Traceback" not in result.stdout + result.stderr
+    return lines[0]
+
+
+def snapshot(run: Path) -> dict[str, bytes]:
+    """Every file of a run directory (the lock aside) and its bytes."""
+    return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*"))
+            if p.is_file() and p.name != LOCK_NAME}
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    """One TINY run (checkpoints at 200 and 400) that the cases below copy or point at, never modify."""
+    run = tmp_path_factory.mktemp("finished") / "run"
+    result = run_cli([*TINY, f"hydra.run.dir={run}"], cwd=run.parent)
+    assert result.returncode == 0, result.stderr
+    return run
+
+
+@pytest.fixture(scope="module")
+def reference_600(tmp_path_factory) -> Path:
+    """The uninterrupted TINY run to 600 steps: what every repaired or resumed run must equal."""
+    run = tmp_path_factory.mktemp("ref600") / "run"
+    result = run_cli([*TINY, "total_steps=600", f"hydra.run.dir={run}"], cwd=run.parent)
+    assert result.returncode == 0, result.stderr
+    return run
+
+
+def copy_run(source: Path, target: Path) -> Path:
+    subprocess.run(["cp", "-a", str(source), str(target)], check=True)
+    return target
+
+
+# --- 2. a run directory holds one run --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("change", ["seed=3", "algo=ddpg", "total_steps=600"])
+def test_a_fresh_run_into_a_used_directory_is_refused_and_changes_nothing(change, finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    before = snapshot(run)
+    line = one_error_line(rl_train(*TINY, change, f"hydra.run.dir={run}"), "already holds a run", code=2)
+    assert "resume=auto" in line
+    assert snapshot(run) == before  # .hydra/config.yaml included: the refused run's config is not recorded
+
+
+def test_a_directory_with_logs_but_no_checkpoint_is_refused_too(finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    subprocess.run(["rm", "-r", str(run / "checkpoints")], check=True)
+    before = snapshot(run)
+    one_error_line(rl_train(*TINY, "seed=1", f"hydra.run.dir={run}"), "already holds a run (train.csv, eval.csv")
+    assert snapshot(run) == before
+
+
+def test_a_second_process_on_the_same_directory_is_refused_while_the_first_runs(tmp_path, reference_600):
+    run = tmp_path / "run"
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    first = subprocess.Popen([str(Path(sys.executable).parent / "rl-train"), *TINY, "total_steps=600",
+                              f"hydra.run.dir={run}"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+    deadline = time.monotonic() + 120
+    while not (run / "train.csv").exists():  # the first one holds the lock and writes
+        assert first.poll() is None and time.monotonic() < deadline, first.communicate()
+        time.sleep(0.05)
+    for args in (["resume=auto"], []):
+        second = run_cli([*TINY, "total_steps=600", f"hydra.run.dir={run}", *args], cwd=tmp_path)
+        one_error_line(second, f"is in use by another rl-train (pid {first.pid})", code=2)
+    assert first.wait(timeout=300) == 0, first.communicate()
+    assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
+
+
+def test_a_lock_left_by_a_dead_process_is_taken_over(tmp_path, reference_600):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / LOCK_NAME).write_text("999999999\n")  # what a SIGKILLed owner leaves: its pid, no lock held
+    result = rl_train(*TINY, "total_steps=600", f"hydra.run.dir={run}")
+    assert result.returncode == 0, result.stderr
+    assert "a previous rl-train (pid 999999999) ended without releasing" in result.stdout
+    assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
+    assert (run / LOCK_NAME).read_text() == ""  # a clean end leaves no owner behind
+
+
+# --- 3. resume never destroys ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("change", ["algo=ddpg", "env.id=MountainCarContinuous-v0", "seed=4"])
+def test_a_refused_resume_of_another_run_leaves_the_target_as_it_was(change, finished_run, tmp_path):
+    target = tmp_path / "target"
+    assert run_cli([*TINY, "seed=1", "total_steps=200", f"hydra.run.dir={target}"], cwd=tmp_path).returncode == 0
+    before = snapshot(target)
+    line = one_error_line(rl_train(*TINY, change, f"resume={finished_run}", f"hydra.run.dir={target}"), "")
+    assert "resume:" in line or "already holds a run" in line
+    assert snapshot(target) == before
+
+
+def test_resuming_another_run_into_a_used_directory_is_refused_even_when_compatible(finished_run, tmp_path):
+    target = copy_run(finished_run, tmp_path / "target")
+    (target / "eval.csv").write_text((target / "eval.csv").read_text() + "")  # same run, copied elsewhere
+    other = copy_run(finished_run, tmp_path / "other")
+    before = snapshot(target)
+    one_error_line(rl_train(*TINY, "total_steps=600", f"resume={other}", f"hydra.run.dir={target}"),
+                   "already holds a run")
+    assert snapshot(target) == before
+
+
+def test_resume_of_another_run_into_a_new_directory_brings_its_logs(finished_run, reference_600, tmp_path):
+    result = rl_train(*TINY, "total_steps=600", f"resume={finished_run}", f"hydra.run.dir={tmp_path / 'new'}")
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "new" / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
+
+
+def test_resume_auto_uses_a_valid_last_pt_when_the_step_files_are_gone(finished_run, reference_600, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    for step_file in (run / "checkpoints").glob("step_*.pt"):
+        if not step_file.name.endswith(".buffer.pt") or "0000000200" in step_file.name:
+            step_file.unlink()
+    result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+    assert result.returncode == 0, result.stderr
+    assert f"resuming from {run / 'checkpoints' / 'last.pt'} at step 400" in result.stdout
+    assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
+
+
+def test_resume_auto_over_logs_without_a_checkpoint_starts_them_clean(finished_run, reference_600, tmp_path):
+    """Killed after an evaluation but before its first checkpoint: rows are not doubled."""
+    run = copy_run(finished_run, tmp_path / "run")
+    subprocess.run(["rm", "-r", str(run / "checkpoints")], check=True)
+    result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+    assert result.returncode == 0, result.stderr
+    assert "starting from step 0, and its old logs (train.csv, eval.csv, tb/) start clean" in result.stdout
+    assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
+    assert len(list((run / "tb").glob("events.out.tfevents.*"))) == 1
+
+
+@pytest.mark.parametrize("tail", ["600,3,-139", "garbage without a newline", "600,3\n", "\x00\x00\x00"])
+def test_a_torn_last_csv_row_is_cut_not_appended_to(tail, finished_run, reference_600, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    for name in ("eval.csv", "train.csv"):
+        with open(run / name, "a") as handle:
+            handle.write(tail)
+    result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+    assert result.returncode == 0, result.stderr
+    assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
+    steps = [line.split(",")[0] for line in (run / "train.csv").read_text().splitlines()[1:]]
+    assert steps == [str(s) for s in range(100, 700, 100)]
+
+
+def test_cut_csv_keeps_complete_rows_up_to_the_step(tmp_path):
+    path = tmp_path / "log.csv"
+    path.write_text("step,x\n100,1\n200,2\n300,3\n400,4")
+    assert cut_csv(path, 300) == 1 and path.read_text() == "step,x\n100,1\n200,2\n300,3\n"
+    path.write_text("step,x\n100,1\n2x0,2\n300,3\n")
+    assert cut_csv(path, 300) == 2 and path.read_text() == "step,x\n100,1\n"  # cut at the first bad row
+    path.write_text("step,x\n100,1\n200\n")
+    assert cut_csv(path, 300) == 1 and path.read_text() == "step,x\n100,1\n"
+
+
+def test_temp_files_left_by_a_kill_are_cleaned_on_the_next_start(finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    ckpts = run / "checkpoints"
+    leftovers = [ckpts / ".step_0000000600.pt.k3j2.tmp", ckpts / ".last.pt.1234.tmp",
+                 ckpts / "step_0000000600.buffer.pt", run / "eval" / ".last_step400_2ep_seed10000.json.partial"]
+    for path in leftovers:
+        path.parent.mkdir(exist_ok=True)
+        path.write_bytes(b"half")
+    result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+    assert result.returncode == 0, result.stderr
+    assert not [p for p in leftovers if p.exists() and p.read_bytes() == b"half"]
+    # the orphan buffer file was removed, then the resumed run wrote its own step 600 (and its buffer)
+    assert load(ckpts / "step_0000000600.pt")["buffer_file"] == "step_0000000600.buffer.pt"
+    assert load(ckpts / "step_0000000600.buffer.pt")["size"] > 600
+
+
+# --- checkpoints: structure, disk full, second Ctrl-C ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("damage", ["no agent", "agent a list", "no config", "counters without step",
+                                    "actor missing", "actor of another shape"])
+def test_a_tagged_checkpoint_with_the_wrong_structure_is_one_line(damage, finished_run, tmp_path):
+    state = load(finished_run / "checkpoints" / "last.pt")
+    if damage == "no agent":
+        del state["agent"]
+    elif damage == "agent a list":
+        state["agent"] = [1, 2]
+    elif damage == "no config":
+        del state["config"]
+    elif damage == "counters without step":
+        state["counters"] = {}
+    elif damage == "actor missing":
+        del state["agent"]["actor"]
+    else:
+        state["agent"]["actor"]["out.weight"] = torch.zeros(7, 7)
+    bad = tmp_path / "bad.pt"
+    torch.save({**state, "has_buffer": False}, bad)
+    assert state.get("format") == FORMAT
+    target = tmp_path / "new"
+    one_error_line(rl_train(*TINY, f"resume={bad}", f"hydra.run.dir={target}"), str(bad), code=2)
+    assert not (target / "eval.csv").exists() and not (target / "checkpoints").exists()
+    one_error_line(rl_eval(f"checkpoint={bad}"), str(bad) if "actor" not in damage else "does not fit")
+
+
+def test_disk_full_during_a_checkpoint_keeps_the_previous_one_valid(finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    before = {p.name: p.read_bytes() for p in (run / "checkpoints").iterdir()}
+    limit = 2_500_000  # bytes per file: the CSVs and best.pt fit, a full step checkpoint (~3.3 MB) does not
+
+    def file_size_limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    result = subprocess.run([str(Path(sys.executable).parent / "rl-train"), *TINY, "total_steps=600", "resume=auto",
+                             f"hydra.run.dir={run}"], env=env, capture_output=True, text=True, timeout=300,
+                            preexec_fn=file_size_limit)
+    line = one_error_line(result, "cannot write", code=1)
+    assert "step_0000000600.pt" in line and "previous checkpoint is kept" in line
+    after = {p.name: p.read_bytes() for p in (run / "checkpoints").iterdir() if p.name != "best.pt"}
+    assert after == {k: v for k, v in before.items() if k != "best.pt"}  # no new file, half or whole
+    assert load(run / "checkpoints" / "last.pt")["counters"]["step"] == 400
+
+
+def test_a_second_ctrl_c_during_the_final_checkpoint_leaves_only_complete_files(tmp_path):
+    run = tmp_path / "run"
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    # a Hopper buffer of 5000 rows makes the stop's checkpoint write long enough for the second Ctrl-C to land
+    args = [*TINY, "env=hopper", "total_steps=100000", "learning_starts=5000", "checkpoint.every=2000",
+            f"hydra.run.dir={run}"]
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "rl-train"), *args], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (run / "checkpoints" / "step_0000004000.pt").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode in (130, 128 + signal.SIGINT), err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]
+    last = load(run / "checkpoints" / "last.pt")
+    assert last["counters"]["step"] >= 4000
+    resumed = run_cli([*args, "total_steps=6000", "resume=auto"], cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+
+
+# --- 4. results never overwrite unrelated results -----------------------------------------------------------------
+
+
+def test_rl_eval_names_say_what_was_scored(finished_run, tmp_path):
+    a = copy_run(finished_run, tmp_path / "A")
+    b = tmp_path / "B"
+    assert rl_train(*TINY, "seed=7", f"hydra.run.dir={b}").returncode == 0
+    own = rl_eval(f"run={a}", "episodes=1")
+    assert own.returncode == 0, own.stderr
+    own_json = a / "eval" / "last_step400_1ep_seed10000.json"
+    own_bytes = own_json.read_bytes()
+    other = rl_eval(f"run={a}", f"checkpoint={b / 'checkpoints' / 'last.pt'}", "episodes=1")
+    assert other.returncode == 0, other.stderr
+    assert own_json.read_bytes() == own_bytes
+    scored = json.loads((a / "eval" / "B_last_step400_1ep_seed10007.json").read_text())
+    assert scored["checkpoint"] == str(b / "checkpoints" / "last.pt")
+    older = rl_eval(f"run={a}", "checkpoint=checkpoints/step_0000000200.pt", "episodes=1")
+    assert older.returncode == 0 and (a / "eval" / "step_0000000200_step200_1ep_seed10000.json").exists()
+
+
+def _strict_json(text: str) -> object:
+    def refuse(constant: str) -> None:
+        raise ValueError(f"bare {constant} in JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_rl_eval_json_stays_valid_json_when_returns_are_not_finite(tmp_path):
+    run = tmp_path / "run"
+    env = {"PYTHONPATH": str(REPO)}
+    result = run_cli([*TINY, "env.id=tests.unbounded_env:NanReward-v0", f"hydra.run.dir={run}"], cwd=tmp_path,
+                     env=env)
+    # gymnasium's env checker warns about the NaN reward (a real warning); the failure itself is the last line
+    assert result.returncode == 3 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines()[-1].startswith("error: training diverged at step")
+    evaluated = subprocess.run([str(RL_EVAL), f"checkpoint={run / 'checkpoints' / 'diverged.pt'}", "episodes=1",
+                                f"out={tmp_path / 'scores.json'}"], capture_output=True, text=True,
+                               env={**os.environ, **env}, timeout=300)
+    assert evaluated.returncode == 0, evaluated.stderr
+    report = _strict_json((tmp_path / "scores.json").read_text())
+    assert report["return_mean"] is None and report["returns"] == [None]
+
+
+def test_rl_report_skips_a_torn_row_and_leaves_out_a_run_with_mixed_rows(finished_run, tmp_path):
+    torn = copy_run(finished_run, tmp_path / "torn")
+    mixed = copy_run(finished_run, tmp_path / "mixed")
+    clean = copy_run(finished_run, tmp_path / "clean")
+    (torn / "eval.csv").write_text((torn / "eval.csv").read_text() + "600,3,-99")
+    rows = (mixed / "eval.csv").read_text().splitlines(keepends=True)
+    (mixed / "eval.csv").write_text("".join(rows + rows[1:]))  # two seeds' rows in one file
+    out = tmp_path / "report"
+    result = rl_report(str(torn), str(mixed), str(clean), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "torn last row" in result.stderr and "rows of two runs in one eval.csv, left out" in result.stderr
+    table = (out / "report.csv").read_text()
+    assert ",2,400,400," in table  # two runs (torn and clean), both ending at 400: the torn 600 row is no data
+
+
+# --- 5. every user-facing failure is one line ---------------------------------------------------------------------
+
+FLOAT_KEYS = ["algo.gamma", "algo.tau", "algo.lr_actor", "algo.lr_critic", "algo.critic_weight_decay",
+              "algo.target_noise", "algo.target_noise_clip", "algo.utd", "algo.obs_norm_clip", "algo.reward_scale",
+              "algo.grad_clip_norm", "noise.sigma"]
+
+
+@pytest.mark.parametrize("value", ["inf", "-inf", "nan"])
+@pytest.mark.parametrize("key", FLOAT_KEYS)
+def test_every_float_key_must_be_finite(key, value, tmp_path):
+    one_error_line(rl_train(*TINY, f"{key}={value}", f"hydra.run.dir={tmp_path / 'run'}"),
+                   f"{key}={value} is not allowed: must be a finite number", code=2)
+    assert not (tmp_path / "run" / ".hydra").exists()
+
+
+TRAIN_CASES = [
+    # (overrides, text the line must contain); every case leaves no log, checkpoint or .hydra record
+    (["seed=-1"], "seed=-1 is not allowed: must be an integer in [0, 4294967295]"),
+    (["seed=4294967296"], "seed=4294967296"),
+    (["~env"], "env: no env is selected"),
+    (["~noise"], "noise: no noise is selected"),
+    (["~network"], "network: no network is selected"),
+    (["algo.buffer_size=9000000000"], "algo.buffer_size=9000000000 needs"),
+    (["+env.kwargs.foo=1"], "env.kwargs={'foo': 1} rejected by Pendulum-v1"),
+    (["+env.kwargs.g=abc"], "with env.kwargs={'g': 'abc'} fails on its first step"),
+    (["env.kwargs.foo=1"], "To append to your config use +env.kwargs.foo=1"),
+    (["env.id=no_such_module:Task-v0"], "module 'no_such_module' cannot be imported"),
+    (["env.id=tests.unbounded_env:Endless-v0"], "has no time limit"),
+    (["algo.critic_weight_decay=-1"], "algo.critic_weight_decay"),
+    (["noise=ou", "noise.theta=0"], "noise.theta"),
+    (["eval.video_size=8"], "eval.video_size"),
+    (["resume=/no/such/run"], "no such file or directory"),
+]
+
+
+@pytest.mark.parametrize("args,needle", TRAIN_CASES, ids=[" ".join(a) for a, _ in TRAIN_CASES])
+def test_rl_train_mistakes_are_one_line_and_write_nothing(args, needle, tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO))  # tests.unbounded_env
+    run = tmp_path / "run"
+    one_error_line(rl_train(*TINY, *args, f"hydra.run.dir={run}"), needle)
+    assert not [p for p in run.rglob("*") if p.name not in ("train.log", LOCK_NAME)] if run.exists() else True
+
+
+def test_an_output_directory_that_cannot_be_made_is_one_line(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    one_error_line(rl_train(*TINY, f"hydra.run.dir={blocker / 'run'}"), str(blocker))
+    one_error_line(rl_train(*TINY, "hydra.run.dir=/proc/rl_cli_cannot_be_here"), "rl_cli_cannot_be_here")
+
+
+def test_the_sweep_dir_that_cannot_be_made_is_one_line(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    one_error_line(rl_train("-m", *TINY, "seed=0,1", f"hydra.sweep.dir={blocker / 'sweep'}"), str(blocker))
+
+
+EVAL_CASES = [
+    (["device=tpu"], "device='tpu' is not allowed"),
+    (["seed=-5"], "seed=-5 is not allowed"),
+    (["seed=99999999999"], "seed=99999999999 is not allowed"),
+    (["out=DIR"], "is a directory"),
+    (["out=FILE/scores.json"], "is a file, not a directory"),
+    (["checkpoint=checkpoints/nope.pt"], "no such file"),
+]
+
+
+@pytest.mark.parametrize("args,needle", EVAL_CASES, ids=[" ".join(a) for a, _ in EVAL_CASES])
+def test_rl_eval_mistakes_are_one_line(args, needle, finished_run, tmp_path):
+    (tmp_path / "FILE").write_text("")
+    args = [a.replace("DIR", str(tmp_path)).replace("FILE", str(tmp_path / "FILE")) for a in args]
+    before = snapshot(finished_run)
+    one_error_line(rl_eval(f"run={finished_run}", *args), needle, code=2)
+    assert snapshot(finished_run) == before
+
+
+def test_rl_report_mistakes_are_one_line(finished_run, tmp_path):
+    (tmp_path / "FILE").write_text("")
+    one_error_line(rl_report(str(finished_run), "--out", str(tmp_path / "FILE")), "is a file, not a directory", 2)
+    one_error_line(rl_report(str(finished_run), "--out", str(tmp_path / "FILE" / "x")), "is a file", 2)
+    broken = copy_run(finished_run, tmp_path / "broken")
+    (broken / ".hydra" / "overrides.yaml").write_text("- seed=0\n  bad: [indent\n")
+    one_error_line(rl_report(str(broken), "--out", str(tmp_path / "r")), "overrides.yaml: cannot be read", 2)
+    (broken / ".hydra" / "overrides.yaml").write_text("seed: 0\n")
+    one_error_line(rl_report(str(broken), "--out", str(tmp_path / "r")), "should hold a list of overrides", 2)
+    (broken / ".hydra" / "config.yaml").write_text("- just\n- a list\n")
+    one_error_line(rl_report(str(broken), "--out", str(tmp_path / "r")), "config.yaml: should hold a config", 2)
+
+
+# --- 6. small correctness fixes -------------------------------------------------------------------------------
+
+
+def test_the_buffer_file_holds_only_the_filled_rows(tmp_path):
+    import numpy as np
+
+    from rl_cli.buffer import ReplayBuffer
+
+    buffer = ReplayBuffer(200_000, 17, 6)
+    sizes = []
+    for rows in (10, 1000, 5000):
+        while buffer.size < rows:
+            buffer.add(np.zeros((1, 17)), np.zeros((1, 6)), np.zeros(1), np.zeros(1, bool), np.zeros(1, bool), None)
+        torch.save(buffer.state_dict(), tmp_path / f"{rows}.pt")
+        sizes.append((tmp_path / f"{rows}.pt").stat().st_size)
+    per_row = ReplayBuffer.estimate_bytes(1, 17, 6)
+    assert sizes[0] < 20_000 < sizes[1] < sizes[2]  # grows with the fill
+    assert sizes[2] < 5000 * per_row * 1.1 < buffer.nbytes() / 10  # never the whole preallocated storage
+
+
+def test_instantiate_guard_covers_nested_targets():
+    from omegaconf import OmegaConf
+
+    from rl_cli.build import instantiate_safely
+    from rl_cli.errors import ConfigError
+
+    nested = OmegaConf.create({"_target_": "rl_cli.noise.GaussianNoise", "sigma": 0.1,
+                               "sigma_final": {"_target_": "os.system", "_args_": ["true"]}})
+    with pytest.raises(ConfigError, match=r"noise\.sigma_final\._target_='os\.system' is not allowed"):
+        instantiate_safely(nested, "noise", num_envs=1, act_dim=1, seed=0)
+    with pytest.raises(ConfigError, match=r"noise\._target_ is missing"):
+        instantiate_safely(OmegaConf.create({"sigma": 0.1}), "noise")
