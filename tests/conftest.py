@@ -77,3 +77,25 @@ def restore_torch_threads():
     threads = torch.get_num_threads()
     yield
     torch.set_num_threads(threads)
+
+
+def train_cli(*args: str) -> CliResult:
+    """rl-train's console entry, in this process."""
+    from rl_cli.train import cli
+
+    return run_in_process(cli, "rl-train", args)
+
+
+def eval_cli(*args: str) -> CliResult:
+    """rl-eval's console entry, in this process."""
+    from rl_cli.evaluate import cli
+
+    return run_in_process(lambda: cli(), "rl-eval", args)
+
+
+def report_cli(*args: str) -> CliResult:
+    """rl-report's console entry, in this process."""
+    from rl_cli.report import cli
+
+    return run_in_process(lambda: cli(), "rl-report", args)
+

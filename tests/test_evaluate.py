@@ -15,15 +15,16 @@ from tensorboard.backend.event_processing.event_file_loader import EventFileLoad
 
 from rl_cli.runs import read_run
 
-from .conftest import TINY, run_cli
+from .conftest import TINY, eval_cli, run_cli
 
 RL_EVAL = Path(sys.executable).parent / "rl-eval"
 # HalfCheetah never terminates early; 50-step episodes keep the video short but not trivial
 CHEETAH = [o for o in TINY if not o.startswith("env=")] + ["env=halfcheetah", "env.max_episode_steps=50"]
 
 
-def rl_eval(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(RL_EVAL), *args], capture_output=True, text=True, timeout=300)
+def rl_eval(*args: str):
+    """rl-eval in this process; test_rl_eval_in_a_real_process runs the installed command once."""
+    return eval_cli(*args)
 
 
 @pytest.fixture(scope="module")
@@ -101,3 +102,13 @@ def test_rl_eval_refuses_a_file_that_is_not_a_checkpoint(tmp_path):
     result = rl_eval(f"checkpoint={bogus}")
     assert result.returncode == 2 and str(bogus) in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "eval").exists()
+
+
+def test_rl_eval_in_a_real_process(cheetah_run, tmp_path):
+    result = subprocess.run([str(RL_EVAL), f"run={cheetah_run}", "episodes=1", f"out={tmp_path / 's.json'}"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines()[-1] == f"results: {tmp_path / 's.json'}"
+    bad = subprocess.run([str(RL_EVAL), "episodes=0", f"run={cheetah_run}"], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines() == ["error: episodes=0 is not allowed: must be >= 1"]
+

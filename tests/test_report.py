@@ -15,6 +15,8 @@ from scipy.stats import trim_mean
 from rl_cli.report import bootstrap_ci, group_runs, iqm, legend_label, report
 from rl_cli.runs import find_runs, write_sweep_index
 
+from .conftest import report_cli
+
 RL_REPORT = Path(sys.executable).parent / "rl-report"
 
 
@@ -125,7 +127,7 @@ def test_rl_report_bad_input_is_one_line(tmp_path, args, needle):
     bad = make_run(tmp_path / "bad", "td3", "Hopper-v5", 0, [1000], [1.0])
     (bad / "eval.csv").write_text("step,episodes,return_mean\n1000,10,oops\n")
     args = [a.format(empty=tmp_path / "empty", bad=bad) for a in args]
-    result = subprocess.run([str(RL_REPORT), *args], capture_output=True, text=True)
+    result = report_cli(*args)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], result.stderr

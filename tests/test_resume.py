@@ -15,7 +15,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from rl_cli.checkpoint import FORMAT, Checkpointer, CheckpointError, load
 from rl_cli.train import train
 
-from .conftest import RL_TRAIN, TINY, compose_cfg, run_cli
+from .conftest import RL_TRAIN, TINY, compose_cfg, run_cli, train_cli
 
 BASE = ["total_steps=900", "learning_starts=200", "algo.batch_size=64", "eval.every=300", "eval.episodes=2",
         "log.every=100", "checkpoint.every=300", "log.progress=false", "threads=1"]
@@ -129,7 +129,7 @@ def test_no_valid_checkpoint_stops_with_one_line(tmp_path):
     train(compose_cfg(TINY), run_dir=tmp_path)
     for path in Checkpointer(tmp_path).history():
         path.write_bytes(b"not a checkpoint")
-    result = run_cli([*TINY, f"hydra.run.dir={tmp_path}", "resume=auto"], cwd=tmp_path)
+    result = train_cli(*TINY, f"hydra.run.dir={tmp_path}", "resume=auto")
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert lines[-1].startswith("error: no valid checkpoint in ")
@@ -149,7 +149,7 @@ def test_checkpoint_with_a_pickled_object_is_refused_and_never_run(tmp_path):
     torch.save({"format": FORMAT, "payload": RunsCode(str(marker))}, evil)
     with pytest.raises(CheckpointError, match="refused"):
         Checkpointer(tmp_path).open(evil)
-    result = run_cli([*TINY, f"hydra.run.dir={tmp_path / 'run'}", f"resume={evil}"], cwd=tmp_path)
+    result = train_cli(*TINY, f"hydra.run.dir={tmp_path / 'run'}", f"resume={evil}")
     assert result.returncode == 2
     assert "refused" in result.stderr.strip().splitlines()[-1]
     assert not marker.exists()
@@ -157,14 +157,14 @@ def test_checkpoint_with_a_pickled_object_is_refused_and_never_run(tmp_path):
 
 def test_tampered_saved_config_cannot_name_code(tmp_path):
     run = tmp_path / "run"
-    assert run_cli([*TINY, f"hydra.run.dir={run}"], cwd=tmp_path).returncode == 0
+    assert train_cli(*TINY, f"hydra.run.dir={run}").returncode == 0
     saved = run / ".hydra" / "config.yaml"
     marker = tmp_path / "pwned"
     text = saved.read_text().replace("_target_: rl_cli.noise.GaussianNoise", "_target_: os.system")
     saved.write_text(text + "\n# tampered\n")
     assert "os.system" in saved.read_text()
-    again = run_cli(["--config-path", str(run / ".hydra"), "--config-name", "config",
-                     f"hydra.run.dir={tmp_path / 'again'}", f"+noise.command=touch {marker}"], cwd=tmp_path)
+    again = train_cli("--config-path", str(run / ".hydra"), "--config-name", "config",
+                      f"hydra.run.dir={tmp_path / 'again'}", f"+noise.command=touch {marker}")
     assert again.returncode == 2
     assert "only classes inside rl_cli" in again.stderr.strip().splitlines()[-1]
     assert not marker.exists()
@@ -172,18 +172,17 @@ def test_tampered_saved_config_cannot_name_code(tmp_path):
 
 def test_incompatible_resume_is_refused(tmp_path):
     train(compose_cfg(TINY), run_dir=tmp_path / "a")
-    result = run_cli([*TINY, "algo=ddpg", f"hydra.run.dir={tmp_path / 'b'}", f"resume={tmp_path / 'a'}"],
-                     cwd=tmp_path)
+    result = train_cli(*TINY, "algo=ddpg", f"hydra.run.dir={tmp_path / 'b'}", f"resume={tmp_path / 'a'}")
     assert result.returncode == 2
     line = result.stderr.strip().splitlines()[-1]
     assert "resume:" in line and "algo." in line
-    other_env = run_cli([*TINY, "env.id=MountainCarContinuous-v0", f"hydra.run.dir={tmp_path / 'c'}",
-                         f"resume={tmp_path / 'a' / 'checkpoints' / 'last.pt'}"], cwd=tmp_path)
+    other_env = train_cli(*TINY, "env.id=MountainCarContinuous-v0", f"hydra.run.dir={tmp_path / 'c'}",
+                          f"resume={tmp_path / 'a' / 'checkpoints' / 'last.pt'}")
     assert other_env.returncode == 2 and "env.id" in other_env.stderr.strip().splitlines()[-1]
 
 
 def test_divergence_stops_with_message_and_diverged_checkpoint(tmp_path):
-    result = run_cli([*TINY, "algo.reward_scale=1e38", f"hydra.run.dir={tmp_path}"], cwd=tmp_path)
+    result = train_cli(*TINY, "algo.reward_scale=1e38", f"hydra.run.dir={tmp_path}")
     assert result.returncode == 3, result.stderr
     line = result.stderr.strip().splitlines()[-1]
     assert line.startswith("error: training diverged at step ") and "critic_loss" in line

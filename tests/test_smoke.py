@@ -11,7 +11,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from rl_cli.checkpoint import load
 from rl_cli.train import train
 
-from .conftest import TINY, compose_cfg, run_cli
+from .conftest import TINY, compose_cfg, train_cli
 
 SCALARS = {"train/episode_return", "train/episode_length", "eval/return_mean", "eval/return_std", "loss/critic",
            "loss/actor", "q/mean", "q/target_mean", "perf/sps", "train/sigma"}
@@ -66,19 +66,18 @@ def test_same_seed_runs_write_identical_eval_csv(tmp_path):
     args = [*TINY, "total_steps=600", "seed=5", "noise=ou"]
     outputs = []
     for name in ("a", "b"):
-        result = run_cli([*args, f"hydra.run.dir={tmp_path / name}"], cwd=tmp_path)
+        result = train_cli(*args, f"hydra.run.dir={tmp_path / name}")
         assert result.returncode == 0, result.stderr
         outputs.append((tmp_path / name / "eval.csv").read_bytes())
     assert outputs[0] == outputs[1]
-    other = run_cli([*TINY, "total_steps=600", "seed=6", "noise=ou", f"hydra.run.dir={tmp_path / 'c'}"],
-                    cwd=tmp_path)
+    other = train_cli(*TINY, "total_steps=600", "seed=6", "noise=ou", f"hydra.run.dir={tmp_path / 'c'}")
     assert other.returncode == 0
     assert (tmp_path / "c" / "eval.csv").read_bytes() != outputs[0]
 
 
 def test_cli_contract_run_dir_and_last_line(tmp_path):
     run_dir = tmp_path / "run"
-    result = run_cli([*TINY, "env.num_envs=2", "algo.utd=0.5", f"hydra.run.dir={run_dir}"], cwd=tmp_path)
+    result = train_cli(*TINY, "env.num_envs=2", "algo.utd=0.5", f"hydra.run.dir={run_dir}")
     assert result.returncode == 0, result.stderr
     lines = result.stdout.strip().splitlines()
     assert lines[0] == f"run directory: {run_dir}"

@@ -247,18 +247,19 @@ def test_optuna_search_maximises_the_returned_eval_return(tmp_path):
 
 GRID_WITH_A_FAILING_TRIAL = """\
 # @package _global_
-# the td3_optuna preset's sweeper settings with a grid over two batch sizes, so the failing trial is certain:
-# batch 100000 fails validation (learning_starts must cover one batch)
+# the td3_optuna preset's sweeper settings over a grid of four batch sizes, two of which fail validation
+# (learning_starts=200 must cover one batch). Three trials draw three different grid points, so at least one
+# fails and at least one finishes; the grid is never exhausted (that makes optuna's grid sampler stop the study).
 defaults:
   - override /hydra/sweeper: optuna
   - override /hydra/sweeper/sampler: grid
 hydra:
   sweeper:
     direction: maximize
-    n_trials: 2
+    n_trials: 3
     max_failure_rate: 1.0
     params:
-      algo.batch_size: choice(64, 100000)
+      algo.batch_size: choice(64, 128, 100000, 200000)
 """
 
 
@@ -270,12 +271,15 @@ def test_optuna_records_a_failed_trial_and_the_study_goes_on(tmp_path):
     tiny = [o for o in SWEEP_TINY if not o.startswith("algo.batch_size=")]  # the sweeper sets it
     result = run_cli(["--config-dir", str(tmp_path / "conf"), "-m", "hparams_search=grid_fail", *tiny], cwd=tmp_path)
     sweep = _sweep_dir(tmp_path)
-    failed_job = next(row["job"] for row in _rows(sweep / "index.csv") if "batch_size=100000" in row["overrides"])
-    index = assert_failed_jobs_recorded(sweep, result, {failed_job: "learning_starts"}, 1)
+    rows = _rows(sweep / "index.csv")
+    too_big = {row["job"] for row in rows if "batch_size=100000" in row["overrides"] or
+               "batch_size=200000" in row["overrides"]}
+    assert len(rows) == 3 and 1 <= len(too_big) <= 2, rows
+    index = assert_failed_jobs_recorded(sweep, result, dict.fromkeys(too_big, "learning_starts"), 3 - len(too_big))
     best = yaml.safe_load((sweep / "optimization_results.yaml").read_text())
-    finished = next(row for row in index if row["status"] == "finished")
-    assert best["best_params"] == {"algo.batch_size": 64}
-    assert best["best_value"] == pytest.approx(float(finished["final_return"]))
+    finished = [row for row in index if row["status"] == "finished"]
+    assert best["best_params"]["algo.batch_size"] in (64, 128)
+    assert best["best_value"] == pytest.approx(max(float(row["final_return"]) for row in finished))
 
 
 def test_a_sequential_sweep_runs_every_job_after_a_failed_one(tmp_path):

@@ -16,27 +16,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_cli import evaluate as rl_eval_module
-from rl_cli import report as rl_report_module
-from rl_cli import train as rl_train_module
 from rl_cli.checkpoint import FORMAT, load
 from rl_cli.rundir import LOCK_NAME, cut_csv
 
-from .conftest import REPO, TINY, run_cli, run_in_process
+from .conftest import REPO, TINY, eval_cli, report_cli, run_cli, train_cli
 
-RL_EVAL = Path(sys.executable).parent / "rl-eval"
-
-
-def rl_train(*args: str):
-    return run_in_process(rl_train_module.cli, "rl-train", args)
-
-
-def rl_eval(*args: str):
-    return run_in_process(lambda: rl_eval_module.cli(), "rl-eval", args)
-
-
-def rl_report(*args: str):
-    return run_in_process(lambda: rl_report_module.cli(), "rl-report", args)
+rl_train, rl_eval, rl_report = train_cli, eval_cli, report_cli
 
 
 def one_error_line(result, needle: str, code: int | None = None) -> str:
@@ -61,7 +46,7 @@ def snapshot(run: Path) -> dict[str, bytes]:
 def finished_run(tmp_path_factory) -> Path:
     """One TINY run (checkpoints at 200 and 400) that the cases below copy or point at, never modify."""
     run = tmp_path_factory.mktemp("finished") / "run"
-    result = run_cli([*TINY, f"hydra.run.dir={run}"], cwd=run.parent)
+    result = rl_train(*TINY, f"hydra.run.dir={run}")
     assert result.returncode == 0, result.stderr
     return run
 
@@ -70,7 +55,7 @@ def finished_run(tmp_path_factory) -> Path:
 def reference_600(tmp_path_factory) -> Path:
     """The uninterrupted TINY run to 600 steps: what every repaired or resumed run must equal."""
     run = tmp_path_factory.mktemp("ref600") / "run"
-    result = run_cli([*TINY, "total_steps=600", f"hydra.run.dir={run}"], cwd=run.parent)
+    result = rl_train(*TINY, "total_steps=600", f"hydra.run.dir={run}")
     assert result.returncode == 0, result.stderr
     return run
 
@@ -134,7 +119,7 @@ def test_a_lock_left_by_a_dead_process_is_taken_over(tmp_path, reference_600):
 @pytest.mark.parametrize("change", ["algo=ddpg", "env.id=MountainCarContinuous-v0", "seed=4"])
 def test_a_refused_resume_of_another_run_leaves_the_target_as_it_was(change, finished_run, tmp_path):
     target = tmp_path / "target"
-    assert run_cli([*TINY, "seed=1", "total_steps=200", f"hydra.run.dir={target}"], cwd=tmp_path).returncode == 0
+    assert rl_train(*TINY, "seed=1", "total_steps=200", f"hydra.run.dir={target}").returncode == 0
     before = snapshot(target)
     line = one_error_line(rl_train(*TINY, change, f"resume={finished_run}", f"hydra.run.dir={target}"), "")
     assert "resume:" in line or "already holds a run" in line
@@ -268,13 +253,13 @@ def test_disk_full_during_a_checkpoint_keeps_the_previous_one_valid(finished_run
 def test_a_second_ctrl_c_during_the_final_checkpoint_leaves_only_complete_files(tmp_path):
     run = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
-    # a Hopper buffer of 5000 rows makes the stop's checkpoint write long enough for the second Ctrl-C to land
-    args = [*TINY, "env=hopper", "total_steps=100000", "learning_starts=5000", "checkpoint.every=2000",
+    # a Hopper buffer of 2000+ rows makes the stop's checkpoint write long enough for the second Ctrl-C to land
+    args = [*TINY, "env=hopper", "total_steps=100000", "learning_starts=3000", "checkpoint.every=1000",
             f"hydra.run.dir={run}"]
     proc = subprocess.Popen([str(Path(sys.executable).parent / "rl-train"), *args], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
-    while not (run / "checkpoints" / "step_0000004000.pt").exists():
+    while not (run / "checkpoints" / "step_0000002000.pt").exists():
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.02)
     proc.send_signal(signal.SIGINT)
@@ -286,8 +271,8 @@ def test_a_second_ctrl_c_during_the_final_checkpoint_leaves_only_complete_files(
     assert len(lines) == 1 and "Traceback" not in err, err
     assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]
     last = load(run / "checkpoints" / "last.pt")
-    assert last["counters"]["step"] >= 4000
-    resumed = run_cli([*args, "total_steps=6000", "resume=auto"], cwd=tmp_path)
+    assert last["counters"]["step"] >= 2000
+    resumed = rl_train(*args, "total_steps=3300", "resume=auto")
     assert resumed.returncode == 0, resumed.stderr
 
 
@@ -318,17 +303,15 @@ def _strict_json(text: str) -> object:
     return json.loads(text, parse_constant=refuse)
 
 
-def test_rl_eval_json_stays_valid_json_when_returns_are_not_finite(tmp_path):
+def test_rl_eval_json_stays_valid_json_when_returns_are_not_finite(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO))  # tests.unbounded_env
     run = tmp_path / "run"
-    env = {"PYTHONPATH": str(REPO)}
-    result = run_cli([*TINY, "env.id=tests.unbounded_env:NanReward-v0", f"hydra.run.dir={run}"], cwd=tmp_path,
-                     env=env)
+    result = rl_train(*TINY, "env.id=tests.unbounded_env:NanReward-v0", f"hydra.run.dir={run}")
     # gymnasium's env checker warns about the NaN reward (a real warning); the failure itself is the last line
     assert result.returncode == 3 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].startswith("error: training diverged at step")
-    evaluated = subprocess.run([str(RL_EVAL), f"checkpoint={run / 'checkpoints' / 'diverged.pt'}", "episodes=1",
-                                f"out={tmp_path / 'scores.json'}"], capture_output=True, text=True,
-                               env={**os.environ, **env}, timeout=300)
+    evaluated = rl_eval(f"checkpoint={run / 'checkpoints' / 'diverged.pt'}", "episodes=1",
+                        f"out={tmp_path / 'scores.json'}")
     assert evaluated.returncode == 0, evaluated.stderr
     report = _strict_json((tmp_path / "scores.json").read_text())
     assert report["return_mean"] is None and report["returns"] == [None]
