@@ -2,8 +2,8 @@
 # every key is typed by rl_cli/schema.py. Override anything on the command line: rl-train algo=ddpg seed=3
 defaults:
   - train_schema
+  - noise: gaussian     # before algo: an algorithm that explores by itself (sac) selects noise=none
   - algo: td3
-  - noise: gaussian
   - network: mlp
   - env: hopper
   - _self_

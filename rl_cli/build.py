@@ -14,15 +14,18 @@ from gymnasium.vector import VectorEnv
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from rl_cli.agent import TD3Agent
+from rl_cli.agents.base import Agent
+from rl_cli.agents.sac import SACAgent
+from rl_cli.agents.td3 import TD3Agent
 from rl_cli.buffer import ReplayBuffer
 from rl_cli.checkpoint import Checkpointer, Resumable
 from rl_cli.envs import make_env, make_render_env, make_vector_env, probe_env
 from rl_cli.errors import CheckpointError, ConfigError
 from rl_cli.logger import RunLogger
-from rl_cli.networks import Actor, CriticEnsemble
+from rl_cli.networks import Actor, CriticEnsemble, GaussianActor
 from rl_cli.noise import ExplorationNoise
 from rl_cli.normalizer import ObsNormalizer
+from rl_cli.schema import SAC_AGENT, TD3_AGENT, with_agent_target
 
 ALLOWED_TARGET_PREFIX = "rl_cli."
 
@@ -48,9 +51,8 @@ class LoopSettings:
 class Components:
     envs: VectorEnv
     eval_env: gym.Env
-    agent: TD3Agent
+    agent: Agent
     buffer: ReplayBuffer
-    noise: ExplorationNoise
     warmup_rng: np.random.Generator
     logger: RunLogger
     checkpointer: Checkpointer
@@ -110,7 +112,8 @@ def instantiate_safely(node: DictConfig, key: str, **kwargs: Any) -> Any:
     return instantiate(node, **kwargs)
 
 
-def build_agent(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device) -> TD3Agent:
+def build_td3(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
+              noise: ExplorationNoise | None) -> TD3Agent:
     net, algo = cfg.network, cfg.algo
     hidden = list(net.hidden_sizes)
     actor = Actor(obs_dim, act_dim, hidden, net.activation, net.layer_norm)
@@ -120,20 +123,51 @@ def build_agent(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.devic
         actor, critic, normalizer, gamma=algo.gamma, tau=algo.tau, policy_delay=algo.policy_delay,
         target_noise=algo.target_noise, target_noise_clip=algo.target_noise_clip, lr_actor=algo.lr_actor,
         lr_critic=algo.lr_critic, critic_weight_decay=algo.critic_weight_decay, reward_scale=algo.reward_scale,
-        grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1, compile=cfg.compile,
+        grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1, compile=cfg.compile, noise=noise,
     )
 
 
+def build_sac(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
+              noise: ExplorationNoise | None) -> SACAgent:
+    """SAC samples its own policy to explore: ``noise`` (none, checked by validate) is not used."""
+    net, algo = cfg.network, cfg.algo
+    hidden = list(net.hidden_sizes)
+    actor = GaussianActor(obs_dim, act_dim, hidden, net.activation, net.layer_norm, algo.log_std_min,
+                          algo.log_std_max)
+    critic = CriticEnsemble(obs_dim, act_dim, hidden, algo.n_critics, net.activation, net.layer_norm)
+    normalizer = ObsNormalizer(obs_dim, enabled=algo.obs_norm, clip=algo.obs_norm_clip)
+    return SACAgent(
+        actor, critic, normalizer, gamma=algo.gamma, tau=algo.tau, lr_actor=algo.lr_actor, lr_critic=algo.lr_critic,
+        lr_alpha=algo.lr_alpha, init_alpha=algo.init_alpha, autotune=algo.autotune,
+        target_entropy=algo.target_entropy, critic_weight_decay=algo.critic_weight_decay,
+        reward_scale=algo.reward_scale, grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1,
+        compile=cfg.compile,
+    )
+
+
+# algo._target_ -> its builder: the agent classes rl_cli builds (a config cannot name any other class)
+AGENT_BUILDERS = {TD3_AGENT: build_td3, SAC_AGENT: build_sac}
+
+
+def build_agent(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
+                noise: ExplorationNoise | None = None) -> Agent:
+    """The agent that algo._target_ names (TD3 for configs saved before it existed)."""
+    target = str(cfg.algo.get("_target_", TD3_AGENT))
+    if target not in AGENT_BUILDERS:
+        raise ConfigError(f"algo._target_={target!r} is not allowed: one of {', '.join(AGENT_BUILDERS)}")
+    return AGENT_BUILDERS[target](cfg, obs_dim, act_dim, device, noise)
+
+
 def build_policy(config: dict[str, Any], agent_state: dict[str, Any], obs_dim: int, act_dim: int,
-                 device: str = "cpu") -> TD3Agent:
+                 device: str = "cpu") -> Agent:
     """A saved agent (weights and observation normaliser) from a checkpoint's config, for evaluation."""
-    cfg = OmegaConf.create({**config, "compile": False})
+    cfg = OmegaConf.create({**with_agent_target(config), "compile": False})
     agent = build_agent(cfg, obs_dim, act_dim, resolve_device(device))
     load_agent_state(agent, agent_state, "the checkpoint")
     return agent
 
 
-def load_agent_state(agent: TD3Agent, agent_state: dict[str, Any], source: Any) -> None:
+def load_agent_state(agent: Agent, agent_state: dict[str, Any], source: Any) -> None:
     """Load saved agent weights; keys or shapes that do not fit are one CheckpointError naming the file."""
     try:
         agent.load_state_dict(agent_state)
@@ -184,16 +218,17 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     probe_env(eval_env, env_cfg.id, kwargs)
     obs_dim = int(np.prod(envs.single_observation_space.shape))
     act_dim = int(np.prod(envs.single_action_space.shape))
-    agent = build_agent(cfg, obs_dim, act_dim, device)
+    noise = instantiate_safely(cfg.noise, "noise", num_envs=env_cfg.num_envs, act_dim=act_dim, seed=cfg.seed + 3)
+    agent = build_agent(cfg, obs_dim, act_dim, device, noise)
     if resume is not None:
         load_agent_state(agent, resume.state["agent"], resume.path)
     check_buffer_fits(cfg.algo.buffer_size, obs_dim, act_dim)
     buffer = ReplayBuffer(cfg.algo.buffer_size, obs_dim, act_dim, env_cfg.num_envs, device, seed=cfg.seed + 2)
-    noise = instantiate_safely(cfg.noise, "noise", num_envs=env_cfg.num_envs, act_dim=act_dim, seed=cfg.seed + 3)
     components = Components(
-        envs=envs, eval_env=eval_env, agent=agent, buffer=buffer, noise=noise,
+        envs=envs, eval_env=eval_env, agent=agent, buffer=buffer,
         warmup_rng=np.random.default_rng(cfg.seed + 4),
-        logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress, None if resume is None else resume.step),
+        logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress, None if resume is None else resume.step,
+                         metrics=type(agent).METRICS),
         checkpointer=build_checkpointer(cfg, run_dir),
         video_env=make_render_env(env_cfg.id, kwargs, env_cfg.max_episode_steps, cfg.eval.video_size)
         if cfg.eval.record_video else None,

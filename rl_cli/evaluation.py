@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from rl_cli.agent import TD3Agent
+from rl_cli.agents.base import Agent
 
 
 @dataclass
@@ -32,7 +32,7 @@ class EvalResult:
                 "return_max": float(returns.max()), "length_mean": float(np.mean(self.lengths))}
 
 
-def play_episode(agent: TD3Agent, env: gym.Env, seed: int,
+def play_episode(agent: Agent, env: gym.Env, seed: int,
                  on_frame: Callable[[np.ndarray], None] | None = None) -> tuple[float, int]:
     """One deterministic episode from ``env.reset(seed=seed)``; on_frame receives each rendered frame if given."""
     obs, _ = env.reset(seed=seed)
@@ -51,12 +51,12 @@ def play_episode(agent: TD3Agent, env: gym.Env, seed: int,
     return total, length
 
 
-def run_episodes(agent: TD3Agent, env: gym.Env, episodes: int, seed: int) -> EvalResult:
+def run_episodes(agent: Agent, env: gym.Env, episodes: int, seed: int) -> EvalResult:
     played = [play_episode(agent, env, seed + i) for i in range(episodes)]
     return EvalResult([total for total, _ in played], [length for _, length in played])
 
 
-def record_episode(agent: TD3Agent, render_env: gym.Env, seed: int) -> tuple[list[np.ndarray], float]:
+def record_episode(agent: Agent, render_env: gym.Env, seed: int) -> tuple[list[np.ndarray], float]:
     """The frames (H, W, 3 uint8) of the episode seeded ``seed``: the same trajectory run_episodes scores."""
     frames: list[np.ndarray] = []
     total, _ = play_episode(agent, render_env, seed, on_frame=frames.append)

@@ -23,18 +23,17 @@ from rl_cli.rundir import cut_csv
 from rl_cli.schema import flatten
 from rl_cli.video import gif_bytes
 
-TRAIN_FIELDS = ("step", "updates", "episodes", "episode_return", "episode_length", "critic_loss", "actor_loss",
-                "q_mean", "target_q_mean", "sigma", "sps", "time_s")
+# train.csv: these columns, then the agent's own metrics (Agent.METRICS, in its order), then the timings
+TRAIN_HEAD = ("step", "updates", "episodes", "episode_return", "episode_length")
+TRAIN_TAIL = ("sps", "time_s")
 # Config sections shown as columns in TensorBoard's HParams tab
 HPARAM_SECTIONS = ("algo", "noise", "network", "env", "seed", "total_steps", "learning_starts")
 EVAL_FIELDS = ("step", "episodes", "return_mean", "return_std", "return_min", "return_max", "length_mean")
 
-# CSV column -> TensorBoard tag
+# CSV column -> TensorBoard tag (the agent adds its own metrics' tags)
 TB_TAGS = {
-    "episode_return": "train/episode_return", "episode_length": "train/episode_length",
-    "critic_loss": "loss/critic", "actor_loss": "loss/actor", "q_mean": "q/mean", "target_q_mean": "q/target_mean",
-    "sigma": "train/sigma", "sps": "perf/sps", "return_mean": "eval/return_mean", "return_std": "eval/return_std",
-    "length_mean": "eval/length_mean",
+    "episode_return": "train/episode_return", "episode_length": "train/episode_length", "sps": "perf/sps",
+    "return_mean": "eval/return_mean", "return_std": "eval/return_std", "length_mean": "eval/length_mean",
 }
 
 
@@ -127,9 +126,13 @@ class RunLogger:
     restored: a checkpoint that does not fit is refused before any log is cut.
     """
 
-    def __init__(self, run_dir: Path, total_steps: int, progress: bool = True, resume_step: int | None = None):
+    def __init__(self, run_dir: Path, total_steps: int, progress: bool = True, resume_step: int | None = None,
+                 metrics: Mapping[str, str] | None = None):
         self.run_dir = Path(run_dir)
         self.total_steps, self.show_progress, self.resume_step = total_steps, progress, resume_step
+        metrics = dict(metrics or {})
+        self.train_fields = (*TRAIN_HEAD, *metrics, *TRAIN_TAIL)
+        self.tags = {**TB_TAGS, **metrics}
         self.last_eval: float | None = None
         self.last_sps: float | None = None
         self.opened = False
@@ -137,7 +140,7 @@ class RunLogger:
     def open(self) -> RunLogger:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         purge = None if self.resume_step is None else self.resume_step + 1
-        self.train_csv = CsvLog(self.run_dir / "train.csv", TRAIN_FIELDS, self.resume_step)
+        self.train_csv = CsvLog(self.run_dir / "train.csv", self.train_fields, self.resume_step)
         self.eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS, self.resume_step)
         self.tb = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=purge)
         self.progress = Progress(self.total_steps, self.show_progress)
@@ -146,11 +149,14 @@ class RunLogger:
 
     def _scalars(self, step: int, row: Mapping[str, Any]) -> None:
         for key, value in row.items():
-            tag = TB_TAGS.get(key)
+            tag = self.tags.get(key)
             if tag is not None and value is not None and math.isfinite(value):
                 self.tb.add_scalar(tag, value, step)
 
     def log_train(self, row: Mapping[str, Any]) -> None:
+        unknown = set(row) - set(self.train_fields)
+        if unknown:  # a metric nobody declared would be dropped silently: say so instead
+            raise KeyError(f"train.csv has no column for {sorted(unknown)}: add them to the agent's METRICS")
         self.train_csv.write(row)
         self._scalars(row["step"], row)
         self.last_sps = row.get("sps")

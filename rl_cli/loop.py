@@ -126,18 +126,16 @@ class LoopState:
 
 
 def collect_action(c: Components, s: LoopSettings, obs: np.ndarray, step: int) -> np.ndarray:
-    """Uniform random actions during warm-up, then mu(s) + noise clipped to [-1, 1]."""
+    """Uniform random actions during warm-up, then however the agent explores."""
     shape = (obs.shape[0], c.envs.single_action_space.shape[0])
     if step < s.learning_starts:
         return c.warmup_rng.uniform(-1.0, 1.0, size=shape).astype(np.float32)
-    obs_t = torch.as_tensor(obs, dtype=torch.float32, device=c.agent.device)
-    action = c.agent.act(obs_t).cpu().numpy()
-    return np.clip(action + c.noise.sample(step), -1.0, 1.0).astype(np.float32)
+    return c.agent.explore(obs, step)
 
 
 def checkpoint_state(c: Components, s: LoopSettings, state: LoopState) -> dict[str, Any]:
     """Everything the rest of the run depends on, apart from the replay buffer (its own file)."""
-    return {"agent": c.agent.state_dict(), "noise": c.noise.state_dict(), "loop": state.state_dict(),
+    return {"agent": c.agent.state_dict(), "noise": c.agent.exploration_state_dict(), "loop": state.state_dict(),
             "warmup_rng": c.warmup_rng.bit_generator.state, "envs": vector_env_snapshot(c.envs),
             "rng": rng_state(), "config": s.config,
             "counters": {"step": state.step, "updates": c.agent.updates, "episodes": state.episodes.episodes,
@@ -149,7 +147,7 @@ def restore(c: Components, state: LoopState, resumable: Resumable) -> None:
     ckpt = resumable.state
     try:
         c.agent.load_state_dict(ckpt["agent"])
-        c.noise.load_state_dict(ckpt["noise"])
+        c.agent.load_exploration_state_dict(ckpt["noise"])
         c.warmup_rng.bit_generator.state = ckpt["warmup_rng"]
         restore_vector_env(c.envs, ckpt["envs"])
         restore_rng(ckpt["rng"])
@@ -162,7 +160,7 @@ def restore(c: Components, state: LoopState, resumable: Resumable) -> None:
 
 
 def _all_finite(c: Components) -> bool:
-    params = [p for m in (c.agent.actor, c.agent.critic) for p in m.parameters()]
+    params = [p for m in c.agent.networks() for p in m.parameters()]
     norms = torch._foreach_norm(params)
     return bool(torch.isfinite(torch.stack(norms)).all())
 
@@ -217,7 +215,7 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
         c.agent.obs_normalizer.update(torch.as_tensor(next_obs))
         state.episodes.step(reward, ended)
         if ended.any():
-            c.noise.reset(ended)
+            c.agent.episode_ended(ended)
         state.obs = next_obs
         previous = state.step
         state.step += num_envs
@@ -236,7 +234,7 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
             sps = (state.step - log_step) / max(now - log_clock - paused, 1e-9)
             c.logger.log_train({"step": state.step, "updates": c.agent.updates,
                                 "episodes": state.episodes.episodes, **state.episodes.pop(), **metrics,
-                                "sigma": c.noise.sigma(state.step), "sps": sps, "time_s": now - started})
+                                **c.agent.exploration_metrics(state.step), "sps": sps, "time_s": now - started})
             log_clock, log_step, paused = now, state.step, 0.0
         if crossed(previous, state.step, s.eval_every):
             evaluate()

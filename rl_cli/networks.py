@@ -53,6 +53,63 @@ class Actor(nn.Module):
         return torch.tanh(self.out(x))
 
 
+class GaussianActor(nn.Module):
+    """Stochastic policy: obs -> hidden... -> (mean, log_std) of a Gaussian over pre-squash actions u.
+
+    The log-std is bounded smoothly: log_std = min + (max - min) * (tanh(x) + 1) / 2, so the std can neither
+    collapse nor explode. Actions are a = tanh(u); ``sample`` returns a and log pi(a|s) with the tanh correction.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden_sizes: Sequence[int],
+                 activation: str | Activation = Activation.relu, layer_norm: bool = False,
+                 log_std_min: float = -5.0, log_std_max: float = 2.0):
+        super().__init__()
+        sizes = [obs_dim, *hidden_sizes]
+        self.hidden = nn.ModuleList(nn.Linear(i, o) for i, o in itertools.pairwise(sizes))
+        self.norms = nn.ModuleList(nn.LayerNorm(o) for o in sizes[1:]) if layer_norm else None
+        self.out = nn.Linear(sizes[-1], 2 * act_dim)
+        self.act_fn = _activation(activation)
+        self.act_dim = act_dim
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """(mean, log_std) of u, each [B, act_dim]."""
+        x = obs
+        for i, layer in enumerate(self.hidden):
+            x = layer(x)
+            if self.norms is not None:
+                x = self.norms[i](x)
+            x = self.act_fn(x)
+        mean, raw = self.out(x).split(self.act_dim, dim=-1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1.0)
+        return mean, log_std
+
+    def sample(self, obs: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """a ~ pi(.|s) by reparameterisation (a = tanh(mean + std * eps)) and log pi(a|s), shape [B, 1]."""
+        mean, log_std = self(obs)
+        eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        u = mean + log_std.exp() * eps
+        return torch.tanh(u), squashed_gaussian_log_prob(u, eps, log_std)
+
+    def deterministic(self, obs: Tensor) -> Tensor:
+        """tanh(mean): the policy's mode, for evaluation."""
+        return torch.tanh(self(obs)[0])
+
+
+LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def squashed_gaussian_log_prob(u: Tensor, eps: Tensor, log_std: Tensor) -> Tensor:
+    """log pi(tanh(u)) for u = mean + exp(log_std) * eps, summed over action dimensions, shape [B, 1].
+
+    Gaussian part: -eps^2 / 2 - log_std - log(sqrt(2 pi)). Change of variables a = tanh(u) subtracts
+    log(1 - tanh(u)^2) = 2 * (log 2 - u - softplus(-2u)), a form that stays finite where tanh(u) rounds to +-1.
+    """
+    gaussian = -0.5 * eps.pow(2) - log_std - LOG_SQRT_2PI
+    log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+    return (gaussian - log_det).sum(dim=-1, keepdim=True)
+
+
 class EnsembleLinear(nn.Module):
     """n independent linear layers applied to n input batches: x [n, B, in] -> [n, B, out]."""
 
@@ -105,6 +162,19 @@ class CriticEnsemble(nn.Module):
                 x = self.norms[i](x)
             x = self.act_fn(x)
         return self.layers[-1](x)
+
+    def forward_frozen(self, obs: Tensor, act: Tensor) -> Tensor:
+        """All critics Q_i(obs, act), [n, B, 1], with their parameters detached: gradients reach the action only."""
+        x = torch.cat([obs, act], dim=-1).expand(self.n_critics, -1, -1)
+        for i, layer in enumerate(self.layers):
+            x = torch.baddbmm(layer.bias.detach(), x, layer.weight.detach())
+            if i == len(self.layers) - 1:
+                break
+            if self.norms is not None:
+                norm = self.norms[i]
+                x = F.layer_norm(x, x.shape[-1:]) * norm.weight.detach() + norm.bias.detach()
+            x = self.act_fn(x)
+        return x
 
     def q1_frozen(self, obs: Tensor, act: Tensor) -> Tensor:
         """Q_1(obs, act) with the critic's parameters detached: gradients flow to the action only.

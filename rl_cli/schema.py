@@ -33,10 +33,15 @@ class Device(str, Enum):
     cuda = "cuda"
 
 
+TD3_AGENT = "rl_cli.agents.td3.TD3Agent"
+SAC_AGENT = "rl_cli.agents.sac.SACAgent"
+
+
 @dataclass
-class AlgoConfig:
+class TD3Config:
     """TD3 hyper-parameters; DDPG is the same agent with n_critics=1, policy_delay=1, target_noise=0."""
 
+    _target_: str = TD3_AGENT  # the agent class; the builder maps it, only rl_cli's agents are allowed
     name: str = "td3"
     gamma: float = 0.99
     tau: float = 0.005
@@ -48,6 +53,36 @@ class AlgoConfig:
     policy_delay: int = 2
     target_noise: float = 0.2
     target_noise_clip: float = 0.5
+    n_critics: int = 2
+    utd: float = 1.0
+    obs_norm: bool = False
+    obs_norm_clip: float = 10.0
+    reward_scale: float = 1.0
+    grad_clip_norm: float | None = None
+
+
+AlgoConfig = TD3Config  # the name before SAC arrived
+
+
+@dataclass
+class SACConfig:
+    """SAC hyper-parameters (the SAC papers' defaults); it explores by sampling its policy, so noise must be none."""
+
+    _target_: str = SAC_AGENT
+    name: str = "sac"
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    lr_actor: float = 3e-4
+    lr_critic: float = 3e-4
+    lr_alpha: float = 3e-4
+    init_alpha: float = 1.0
+    autotune: bool = True  # learn alpha towards target_entropy; false keeps alpha = init_alpha
+    target_entropy: float | None = None  # null: -|A| (the follow-up paper's heuristic)
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    critic_weight_decay: float = 0.0
     n_critics: int = 2
     utd: float = 1.0
     obs_norm: bool = False
@@ -118,7 +153,7 @@ class LogConfig:
 
 @dataclass
 class TrainConfig:
-    algo: AlgoConfig = MISSING
+    algo: Any = MISSING  # typed by the chosen option's schema (TD3Config or SACConfig)
     noise: Any = MISSING
     network: NetworkConfig = MISSING
     env: EnvConfig = MISSING
@@ -153,6 +188,8 @@ def register_schemas() -> None:
         OmegaConf.register_new_resolver("job_dirname", job_dirname)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
+    cs.store(group="schema/algo", name="td3", node=TD3Config)
+    cs.store(group="schema/algo", name="sac", node=SACConfig)
     cs.store(group="schema/noise", name="gaussian", node=GaussianNoiseConfig)
     cs.store(group="schema/noise", name="ou", node=OUNoiseConfig)
     cs.store(group="schema/noise", name="none", node=NoNoiseConfig)
@@ -205,10 +242,7 @@ def validate(cfg: DictConfig) -> None:
         _check_positive(cfg, key)
     _require(0.0 <= algo.gamma < 1.0, "algo.gamma", "in [0, 1)", algo.gamma)
     _require(0.0 < algo.tau <= 1.0, "algo.tau", "in (0, 1]", algo.tau)
-    _require(algo.policy_delay >= 1, "algo.policy_delay", "an integer >= 1", algo.policy_delay)
     _require(algo.n_critics >= 1, "algo.n_critics", "an integer >= 1", algo.n_critics)
-    _require(algo.target_noise >= 0, "algo.target_noise", ">= 0 (0 turns smoothing off)", algo.target_noise)
-    _require(algo.target_noise_clip >= 0, "algo.target_noise_clip", ">= 0", algo.target_noise_clip)
     _require(algo.critic_weight_decay >= 0, "algo.critic_weight_decay", ">= 0", algo.critic_weight_decay)
     if algo.grad_clip_norm is not None:
         _require(algo.grad_clip_norm > 0, "algo.grad_clip_norm", "> 0 or null (off)", algo.grad_clip_norm)
@@ -216,6 +250,9 @@ def validate(cfg: DictConfig) -> None:
              f"<= algo.buffer_size ({algo.buffer_size})", algo.batch_size)
     _require(algo.buffer_size >= 4 * cfg.env.num_envs, "algo.buffer_size",
              f">= 4 * env.num_envs ({4 * cfg.env.num_envs})", algo.buffer_size)
+    target = str(algo.get("_target_", TD3_AGENT))
+    _require(target in _ALGO_CHECKS, "algo._target_", f"one of rl_cli's agents: {', '.join(_ALGO_CHECKS)}", target)
+    _ALGO_CHECKS[target](cfg)
     _require(cfg.learning_starts >= 0, "learning_starts", ">= 0", cfg.learning_starts)
     _require(cfg.learning_starts >= algo.batch_size, "learning_starts",
              f">= algo.batch_size ({algo.batch_size}) so the first batch is full", cfg.learning_starts)
@@ -240,6 +277,37 @@ def validate(cfg: DictConfig) -> None:
     if cfg.env.max_episode_steps is not None:
         _require(cfg.env.max_episode_steps >= 1, "env.max_episode_steps", ">= 1 or null",
                  cfg.env.max_episode_steps)
+
+
+def _check_td3(cfg: DictConfig) -> None:
+    algo = cfg.algo
+    _require(algo.policy_delay >= 1, "algo.policy_delay", "an integer >= 1", algo.policy_delay)
+    _require(algo.target_noise >= 0, "algo.target_noise", ">= 0 (0 turns smoothing off)", algo.target_noise)
+    _require(algo.target_noise_clip >= 0, "algo.target_noise_clip", ">= 0", algo.target_noise_clip)
+
+
+def _check_sac(cfg: DictConfig) -> None:
+    algo = cfg.algo
+    _check_positive(cfg, "algo.lr_alpha")
+    _check_positive(cfg, "algo.init_alpha")
+    _require(algo.log_std_min < algo.log_std_max, "algo.log_std_min", f"< algo.log_std_max ({algo.log_std_max})",
+             algo.log_std_min)
+    noise = str(cfg.noise.get("_target_", ""))
+    if not noise.endswith(".NoNoise"):
+        raise ConfigError(f"noise: {algo.name} explores by sampling its own policy, so exploration noise would be "
+                          f"added on top of it ({noise.rsplit('.', 1)[-1]}): leave noise at its default for this "
+                          "algorithm (noise=none)")
+
+
+_ALGO_CHECKS = {TD3_AGENT: _check_td3, SAC_AGENT: _check_sac}
+
+
+def with_agent_target(config: dict[str, Any]) -> dict[str, Any]:
+    """A saved config from before SAC (no algo._target_) names the only agent there was: TD3."""
+    algo = config.get("algo")
+    if isinstance(algo, dict) and "_target_" not in algo:
+        return {**config, "algo": {"_target_": TD3_AGENT, **algo}}
+    return config
 
 
 # Keys that must match between a checkpoint and the run that resumes it; the rest (total_steps, eval, log,

@@ -24,7 +24,7 @@ from rl_cli.launchers import threads_for_job
 from rl_cli.paths import CONF_DIR
 from rl_cli.rundir import RunDirLock, clean_temp_files, copy_logs, existing_run_files, start_logs_clean
 from rl_cli.runs import FAILURE_FILE, write_failure
-from rl_cli.schema import check_resume_compatible, register_schemas, validate
+from rl_cli.schema import check_resume_compatible, register_schemas, validate, with_agent_target
 from rl_cli.signals import StopRequested
 
 register_schemas()
@@ -62,8 +62,8 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
     other_source = resumable is not None and resumable.source_run is not None and \
         resumable.source_run.resolve() != run_dir.resolve()
     if resumable is not None:
-        check_resume_compatible(resumable.state["config"], OmegaConf.to_container(cfg, resolve=True,
-                                                                                  enum_to_str=True))
+        check_resume_compatible(with_agent_target(resumable.state["config"]),
+                                OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
         if other_source and existing:
             raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): continue "
                               f"{resumable.source_run} into a new hydra.run.dir, or pass resume=auto to continue "

@@ -15,7 +15,14 @@ from .conftest import REPO, TINY, run_cli, run_in_process
 
 CASES = [
     # (overrides, text the one line must contain)
-    (["algo=sac"], "Available options in 'algo': ddpg, td3"),
+    (["algo=ppo"], "Available options in 'algo': ddpg, sac, td3"),
+    (["algo=sac", "algo.target_noise=0.2"], "Key 'target_noise' not in 'SACConfig'"),
+    (["algo=sac", "algo.policy_delay=2"], "algo.policy_delay"),
+    (["algo=sac", "noise=gaussian"], "sac explores by sampling its own policy"),
+    (["algo=sac", "noise=ou", "noise.sigma=0.3"], "noise=none"),
+    (["algo=sac", "algo.init_alpha=0"], "algo.init_alpha=0"),
+    (["algo=sac", "algo.log_std_min=3"], "algo.log_std_min"),
+    (["algo=td3", "algo.lr_alpha=0.1"], "Key 'lr_alpha' not in 'TD3Config'"),
     (["noise=pink"], "noise/pink"),
     (["env=atari"], "env/atari"),
     (["algo.tauu=0.1"], "algo.tauu"),

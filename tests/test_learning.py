@@ -2,6 +2,8 @@
 
 References measured with Stable-Baselines3 under the same settings on this kind of machine: TD3 -171 and DDPG -156
 on Pendulum-v1 after 10k steps; TD3 holds InvertedPendulum-v5 at 1000 from 30k steps (seeds 0 and 1).
+SAC on Pendulum-v1 after 10k steps, checked by hand with this command for seeds 0, 1 and 2 (the test runs seed 0):
+rl-train algo=sac env=pendulum seed=<s> total_steps=10000 learning_starts=1000 eval.every=10000 eval.episodes=10.
 
 The runs start together as real rl-train processes with one torch thread each, so the two cores work on all of them
 at once; each test waits for its own. The InvertedPendulum run is stopped (SIGTERM) as soon as an evaluation reaches

@@ -24,6 +24,7 @@ CASES = {
     "ddpg-ou": ["env=pendulum", "algo=ddpg", "noise=ou"],
     "td3-ou-3envs": ["env=pendulum", "algo=td3", "noise=ou", "env.num_envs=3"],
     "td3-hopper-mujoco": ["env=hopper", "algo=td3", "noise=gaussian"],
+    "sac-pendulum": ["env=pendulum", "algo=sac"],
 }
 
 
@@ -43,8 +44,8 @@ def wait_for_checkpoint(run_dir: Path, proc: subprocess.Popen, timeout: float = 
 
 def params(run_dir: Path) -> dict[str, torch.Tensor]:
     agent = load(run_dir / "checkpoints" / "last.pt")["agent"]
-    return {f"{net}.{k}": v for net in ("actor", "critic", "actor_target", "critic_target")
-            for k, v in agent[net].items()}
+    return {f"{net}.{k}": v for net in ("actor", "critic", "actor_target", "critic_target", "temperature")
+            if net in agent for k, v in agent[net].items()}
 
 
 def column(path: Path, index: int = 0) -> list[str]:

@@ -15,6 +15,23 @@ from .conftest import TINY, compose_cfg, train_cli
 
 SCALARS = {"train/episode_return", "train/episode_length", "eval/return_mean", "eval/return_std", "loss/critic",
            "loss/actor", "q/mean", "q/target_mean", "perf/sps", "train/sigma"}
+SAC_SCALARS = (SCALARS - {"train/sigma"}) | {"train/alpha", "loss/alpha", "train/entropy"}
+
+
+def test_sac_smoke_run_logs_its_own_metrics(tmp_path):
+    result = train(compose_cfg([*TINY, "algo=sac"]), run_dir=tmp_path)
+    assert math.isfinite(result)
+    header = (tmp_path / "train.csv").read_text().splitlines()[0].split(",")
+    assert header == ["step", "updates", "episodes", "episode_return", "episode_length", "critic_loss", "actor_loss",
+                      "q_mean", "target_q_mean", "alpha", "alpha_loss", "entropy", "sps", "time_s"]
+    last = dict(zip(header, (tmp_path / "train.csv").read_text().splitlines()[-1].split(","), strict=True))
+    assert 0 < float(last["alpha"]) < 1.0  # learned down from 1.0 over 200 updates
+    ckpt = load(tmp_path / "checkpoints" / "last.pt")
+    assert ckpt["config"]["algo"]["name"] == "sac" and ckpt["counters"]["updates"] == 200
+    assert set(ckpt["agent"]) >= {"actor", "critic", "critic_target", "temperature", "alpha_opt"}
+    accumulator = EventAccumulator(str(tmp_path / "tb"))
+    accumulator.Reload()
+    assert set(accumulator.Tags()["scalars"]) >= SAC_SCALARS
 
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg"])

@@ -282,10 +282,12 @@ def test_optuna_records_a_failed_trial_and_the_study_goes_on(tmp_path):
     assert best["best_value"] == pytest.approx(max(float(row["final_return"]) for row in finished))
 
 
-def test_a_sequential_sweep_runs_every_job_after_a_failed_one(tmp_path):
-    result = run_cli(["-m", "algo.tau=1.5,0.005", "seed=0,-1", *SWEEP_TINY], cwd=tmp_path)
+def test_a_sequential_sweep_of_all_three_algorithms_runs_every_job_after_a_failed_one(tmp_path):
+    result = run_cli(["-m", "algo=ddpg,td3,sac", "seed=0,-1", *SWEEP_TINY], cwd=tmp_path)
     sweep = _sweep_dir(tmp_path)
-    assert_failed_jobs_recorded(sweep, result, {"0": "algo.tau=1.5", "1": "seed=-1", "3": "seed=-1"}, 1)
+    index = assert_failed_jobs_recorded(sweep, result, {"1": "seed=-1", "3": "seed=-1", "5": "seed=-1"}, 3)
+    finished = [read_run(sweep / row["dir"]) for row in index if row["status"] == "finished"]
+    assert sorted(run.algo for run in finished) == ["ddpg", "sac", "td3"]  # the three algorithms in one sweep
 
 
 def test_job_dirname_stays_short_flat_and_unique():

@@ -6,29 +6,41 @@ Per gradient step on a batch (s, a, r, s', terminated):
     critic loss = sum_i mean((Q_i(s, a) - y)^2)
 and every policy_delay-th critic update: actor loss = -mean(Q_1(s, mu(s))), then the soft update of all targets
 theta' <- tau * theta + (1 - tau) * theta'. ``update`` returns detached metric tensors and never syncs the device.
+
+Exploration is deterministic policy plus noise: a = clip(mu(s) + noise, -1, 1), the noise process owned by the agent.
 """
 
 from __future__ import annotations
 
 import copy
-from typing import Any
+from typing import Any, ClassVar
 
+import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
+from rl_cli.agents.base import Agent
 from rl_cli.buffer import Batch
 from rl_cli.networks import Actor, CriticEnsemble
+from rl_cli.noise import ExplorationNoise, NoNoise
 from rl_cli.normalizer import ObsNormalizer
 from rl_cli.optim import FlatAdam, flatten_parameters, soft_update
 
 
-class TD3Agent:
+class TD3Agent(Agent):
+    METRICS: ClassVar[dict[str, str]] = {
+        "critic_loss": "loss/critic", "actor_loss": "loss/actor", "q_mean": "q/mean",
+        "target_q_mean": "q/target_mean", "sigma": "train/sigma",
+    }
+
     def __init__(self, actor: Actor, critic: CriticEnsemble, obs_normalizer: ObsNormalizer, *,
                  gamma: float, tau: float, policy_delay: int, target_noise: float, target_noise_clip: float,
                  lr_actor: float, lr_critic: float, critic_weight_decay: float = 0.0,
                  reward_scale: float = 1.0, grad_clip_norm: float | None = None,
-                 device: str | torch.device = "cpu", seed: int = 0, compile: bool = False):
+                 device: str | torch.device = "cpu", seed: int = 0, compile: bool = False,
+                 noise: ExplorationNoise | None = None):
         self.device = torch.device(device)
+        self.noise = noise if noise is not None else NoNoise(1, actor.out.out_features, seed)
         self.actor = actor.to(self.device)
         self.critic = critic.to(self.device)
         self.obs_normalizer = obs_normalizer.to(self.device)
@@ -52,6 +64,21 @@ class TD3Agent:
     def act(self, obs: Tensor) -> Tensor:
         """Deterministic action mu(s) in [-1, 1] for a batch of raw observations."""
         return self.actor(self.obs_normalizer(obs))
+
+    def explore(self, obs: np.ndarray, step: int) -> np.ndarray:
+        """mu(s) + noise, clipped to [-1, 1]."""
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        action = self.act(obs_t).cpu().numpy()
+        return np.clip(action + self.noise.sample(step), -1.0, 1.0).astype(np.float32)
+
+    def episode_ended(self, mask: np.ndarray) -> None:
+        self.noise.reset(mask)
+
+    def exploration_metrics(self, step: int) -> dict[str, float]:
+        return {"sigma": self.noise.sigma(step)}
+
+    def networks(self) -> list[nn.Module]:
+        return [self.actor, self.critic]
 
     def target_action(self, next_obs: Tensor) -> Tensor:
         """mu_targ(s') with clipped smoothing noise (TD3); plain mu_targ(s') when target_noise == 0 (DDPG)."""
@@ -114,3 +141,9 @@ class TD3Agent:
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.generator.set_state(state["generator"])
         self.updates = int(state["updates"])
+
+    def exploration_state_dict(self) -> dict[str, Any]:
+        return self.noise.state_dict()
+
+    def load_exploration_state_dict(self, state: dict[str, Any]) -> None:
+        self.noise.load_state_dict(state)
