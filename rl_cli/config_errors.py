@@ -20,7 +20,8 @@ def _chain(exc: BaseException) -> list[BaseException]:
 
 
 def is_config_error(exc: BaseException) -> bool:
-    return any(isinstance(e, ConfigError | OmegaConfBaseException | HydraException) for e in _chain(exc))
+    return any(isinstance(e, ConfigError | RunDirError | OmegaConfBaseException | HydraException)
+               for e in _chain(exc))
 
 
 def _allowed_keys(exc: OmegaConfBaseException) -> str:

@@ -68,15 +68,11 @@ def parse_args(argv: list[str]) -> EvalArgs:
 
 def check_out_path(out: Path) -> None:
     """out= must name a file that can be written: not a directory, under a directory (made if missing)."""
+    from rl_cli.rundir import check_can_write
+
     if out.is_dir():
         raise ConfigError(f"out={out} is a directory: give a file name, e.g. out={out / 'scores.json'}")
-    parent = out.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise ConfigError(f"out={out}: {parent} is a file, not a directory")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError(f"out={out}: {parent} is not writable")
+    check_can_write(out.parent, "out=")
 
 
 def _finite_or_none(value: Any) -> Any:

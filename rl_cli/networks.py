@@ -31,6 +31,16 @@ def _activation(name: str | Activation):
     return ACTIVATIONS[Activation(name)]
 
 
+def hidden_features(x: Tensor, hidden: nn.ModuleList, norms: nn.ModuleList | None, act_fn) -> Tensor:
+    """The hidden layers of a policy network: linear, optional LayerNorm, activation, layer after layer."""
+    for i, layer in enumerate(hidden):
+        x = layer(x)
+        if norms is not None:
+            x = norms[i](x)
+        x = act_fn(x)
+    return x
+
+
 class Actor(nn.Module):
     """Deterministic policy obs -> hidden... -> act -> tanh, output in [-1, 1]."""
 
@@ -44,13 +54,7 @@ class Actor(nn.Module):
         self.act_fn = _activation(activation)
 
     def forward(self, obs: Tensor) -> Tensor:
-        x = obs
-        for i, layer in enumerate(self.hidden):
-            x = layer(x)
-            if self.norms is not None:
-                x = self.norms[i](x)
-            x = self.act_fn(x)
-        return torch.tanh(self.out(x))
+        return torch.tanh(self.out(hidden_features(obs, self.hidden, self.norms, self.act_fn)))
 
 
 class GaussianActor(nn.Module):
@@ -74,12 +78,7 @@ class GaussianActor(nn.Module):
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """(mean, log_std) of u, each [B, act_dim]."""
-        x = obs
-        for i, layer in enumerate(self.hidden):
-            x = layer(x)
-            if self.norms is not None:
-                x = self.norms[i](x)
-            x = self.act_fn(x)
+        x = hidden_features(obs, self.hidden, self.norms, self.act_fn)
         mean, raw = self.out(x).split(self.act_dim, dim=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1.0)
         return mean, log_std

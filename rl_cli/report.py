@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rl_cli.errors import ConfigError
+from rl_cli.errors import ConfigError, RunDirError
+from rl_cli.rundir import check_can_write
 from rl_cli.runs import RunRecord, find_runs
 
 # Overrides that never tell variants apart: the seed is what we aggregate over, the env has its own panel.
@@ -182,13 +183,10 @@ def check_out_dir(out: Path) -> None:
     """--out must be a directory that exists or can be made, and can be written."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} is a file, not a directory")
-    parent = out
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise ConfigError(f"--out {out}: {parent} is a file, not a directory")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ConfigError(f"--out {out}: {parent} is not writable")
+    try:
+        check_can_write(out, "--out ")
+    except RunDirError as exc:
+        raise ConfigError(str(exc)) from exc
 
 
 def report(paths: list[Path], out: Path | None, confidence: float = 0.95, resamples: int = 2000) -> Path:

@@ -93,6 +93,17 @@ def _orphan_buffer(path: Path) -> bool:
     return not last.exists() or path.stat().st_mtime_ns > last.stat().st_mtime_ns
 
 
+def check_can_write(path: Path, key: str) -> None:
+    """The nearest existing folder above ``path`` must be a directory this process can write (or one line)."""
+    parent = Path(path)
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise RunDirError(f"{key}{path}: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RunDirError(f"{key}{path}: {parent} is not writable")
+
+
 def clean_temp_files(run_dir: Path) -> list[Path]:
     """Remove what a killed process left half-written: temp files, and buffer files whose checkpoint is missing."""
     removed = []

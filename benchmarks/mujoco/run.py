@@ -3,6 +3,7 @@
     python benchmarks/mujoco/run.py                      # TD3 then DDPG, Hopper + HalfCheetah, seeds 0-2, 300k
     python benchmarks/mujoco/run.py --algos td3 --jobs 2  # TD3 only
     python benchmarks/mujoco/run.py --algos ddpg --seeds 0,1  # DDPG with fewer seeds
+    python benchmarks/mujoco/run.py --algos sac          # SAC, Hopper + HalfCheetah, seeds 0-2, 300k
     python benchmarks/mujoco/run.py --report-only        # rebuild the report from what has run so far
 
 Settings are the paper's (the defaults: the seed's hyper-parameter table, 25k uniform warm-up steps, 10
@@ -32,6 +33,8 @@ BIN = Path(sys.executable).parent
 
 # Seed-mean TD3 return of the paper's published curves (10 seeds), as quoted in the issue
 PAPER_TD3 = {"Hopper-v5": {100_000: 660, 300_000: 2410}, "HalfCheetah-v5": {100_000: 5513, 300_000: 7697}}
+# Published SAC at 300k steps on the v4 tasks (10 seeds; the SAC baseline SimbaV2's authors publish), per issue 13
+PUBLISHED_SAC_300K = {"Hopper-v5": 2160, "HalfCheetah-v5": 8593}
 
 
 def sweep_command(args: argparse.Namespace, algo: str) -> list[str]:
@@ -71,8 +74,8 @@ def collect(args: argparse.Namespace, wall_s: float | None, commands: list[list[
         shutil.copy(run.path / "eval.csv", RESULTS / "runs" / f"{run.algo}_{run.env_id}_seed{run.seed}.csv")
     report([r.path for r in runs], RESULTS)  # finished runs only; the others are listed below the table
     lines = ["| env | algo | seeds | mean at 100k | mean at 300k | per seed at 300k (wall time) "
-             "| paper TD3 at 100k | at 300k |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| paper TD3 at 100k | at 300k | published SAC at 300k |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for env in sorted({r.env_id for r in runs}):
         for algo in sorted({r.algo for r in runs if r.env_id == env}):
             group = sorted((r for r in runs if r.env_id == env and r.algo == algo), key=lambda r: r.seed)
@@ -82,8 +85,9 @@ def collect(args: argparse.Namespace, wall_s: float | None, commands: list[list[
                 cells.append(f"{sum(values) / len(values):.0f}" if values else "-")
             per_seed = ", ".join(f"{r.final_return:.0f} (seed {r.seed}, {train_hours(r.path):.2f} h)" for r in group)
             paper = PAPER_TD3.get(env, {}) if algo == "td3" else {}
+            sac = PUBLISHED_SAC_300K.get(env, "-") if algo == "sac" else "-"
             lines.append(f"| {env} | {algo} | {len(group)} | {cells[0]} | {cells[1]} | {per_seed} | "
-                         f"{paper.get(100_000, '-')} | {paper.get(300_000, '-')} |")
+                         f"{paper.get(100_000, '-')} | {paper.get(300_000, '-')} | {sac} |")
     if waiting:
         lines += ["", "Not finished yet (left out above): " + "; ".join(
             f"{r.algo} {r.env_id} seed {r.seed} at step {r.last_step}" for r in waiting)]
