@@ -61,7 +61,7 @@ def test_noise_group_builds_its_class(option, cls, tmp_path):
     cfg = compose_cfg([*TINY, f"noise={option}"])
     components, _ = build(cfg, tmp_path)
     try:
-        assert type(components.noise) is cls
+        assert type(components.agent.noise) is cls  # TD3 owns its exploration noise
     finally:
         components.close()
 
