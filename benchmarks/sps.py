@@ -1,4 +1,4 @@
-"""Learning-phase env steps/s of rl_cli TD3/DDPG against Stable-Baselines3, side by side on this machine.
+"""Learning-phase env steps/s of rl_cli TD3/DDPG/SAC against Stable-Baselines3, side by side on this machine.
 
 Each measurement runs in a fresh subprocess with the same env, network sizes, batch, update ratio and thread count,
 and the libraries alternate A/B/A/B so that machine noise hits both alike; medians and ratios are printed. It also
@@ -7,6 +7,7 @@ transition and resident memory for a 1M Humanoid-sized buffer, and rl_cli's scal
 
     python benchmarks/sps.py                # everything (needs the `bench` extra for SB3)
     python benchmarks/sps.py --quick        # fewer steps and repetitions
+    python benchmarks/sps.py --algos sac --skip-scaling   # SAC beside SB3's SAC only
 """
 
 from __future__ import annotations
@@ -64,17 +65,21 @@ def _worker_sb3(args: argparse.Namespace) -> float:
     import gymnasium as gym
     import numpy as np
     import torch
-    from stable_baselines3 import DDPG, TD3
+    from stable_baselines3 import DDPG, SAC, TD3
     from stable_baselines3.common.noise import NormalActionNoise
 
     torch.set_num_threads(args.threads)
     env = gym.make(ENV_ID)
     act_dim = env.action_space.shape[0]
-    cls = TD3 if args.algo == "td3" else DDPG
-    model = cls("MlpPolicy", env, learning_rate=3e-4, buffer_size=1_000_000, learning_starts=args.warmup,
-                batch_size=args.batch, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
-                action_noise=NormalActionNoise(np.zeros(act_dim), 0.1 * np.ones(act_dim)),
-                policy_kwargs={"net_arch": [args.hidden, args.hidden]}, seed=0, device="cpu", verbose=0)
+    shared = {"learning_rate": 3e-4, "buffer_size": 1_000_000, "learning_starts": args.warmup,
+              "batch_size": args.batch, "tau": 0.005, "gamma": 0.99, "train_freq": 1, "gradient_steps": 1,
+              "policy_kwargs": {"net_arch": [args.hidden, args.hidden]}, "seed": 0, "device": "cpu", "verbose": 0}
+    if args.algo == "sac":  # SB3's defaults are the SAC papers': learned temperature from 1.0, target -|A|
+        model = SAC("MlpPolicy", env, ent_coef="auto", **shared)
+    else:
+        cls = TD3 if args.algo == "td3" else DDPG
+        model = cls("MlpPolicy", env, action_noise=NormalActionNoise(np.zeros(act_dim), 0.1 * np.ones(act_dim)),
+                    **shared)
     model.learn(total_timesteps=args.warmup + 100)  # warm-up plus a few updates
     start = time.perf_counter()
     model.learn(total_timesteps=args.steps, reset_num_timesteps=False)
@@ -172,6 +177,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--worker", choices=sorted(WORKERS))
     parser.add_argument("--algo", default="td3")
+    parser.add_argument("--algos", default="td3,ddpg,sac", help="the algorithms to compare, in order")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--warmup", type=int, default=1000)
@@ -200,23 +206,24 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} cores, threads={args.threads}, env={ENV_ID}, batch={args.batch}, "
           f"hidden={args.hidden}x2, 1 update/step, learning phase {args.steps} steps after {args.warmup} warm-up")
     results: dict[str, dict] = {}
-    for algo in ("td3", "ddpg"):
+    for algo in args.algos.split(","):
         ours, theirs = [], []
         for rep in range(args.reps):
             run_dir = tmp / f"{algo}_{rep}"
             ours.append(measure("rl_cli", algo=algo, num_envs=1, run_dir=run_dir, **common)[0])
             if not args.skip_sb3:
                 theirs.append(measure("sb3", algo=algo, **common)[0])
-        floor_s, info = measure("gemm", algo=algo, **common)
         med = statistics.median(ours)
         line = f"{algo}: rl_cli {med:.0f} steps/s (runs {', '.join(f'{v:.0f}' for v in ours)})"
         if theirs:
             med_sb3 = statistics.median(theirs)
             line += f" | SB3 {med_sb3:.0f} (runs {', '.join(f'{v:.0f}' for v in theirs)}) | ratio {med / med_sb3:.2f}x"
-        line += (f" | GEMM floor {floor_s * 1e3:.2f} ms/update ({info['mflop']:.0f} MFLOP) = {1 / floor_s:.0f} "
-                 f"steps/s, rl_cli at {med * floor_s:.0%} of it")
+        if algo != "sac":  # the floor model counts TD3/DDPG's matrix products
+            floor_s, info = measure("gemm", algo=algo, **common)
+            line += (f" | GEMM floor {floor_s * 1e3:.2f} ms/update ({info['mflop']:.0f} MFLOP) = "
+                     f"{1 / floor_s:.0f} steps/s, rl_cli at {med * floor_s:.0%} of it")
         print(line, flush=True)
-        results[algo] = {"rl_cli": ours, "sb3": theirs, "floor_s": floor_s}
+        results[algo] = {"rl_cli": ours, "sb3": theirs}
 
     resident, info = measure("memory")
     per = info["nbytes"] / 1e6
