@@ -17,7 +17,7 @@ GROUPS = {group: sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
 
 
 def test_groups_hold_the_contract_options():
-    assert {"td3", "ddpg"} <= set(GROUPS["algo"])
+    assert {"td3", "ddpg", "sac"} <= set(GROUPS["algo"])
     assert {"gaussian", "ou", "none"} <= set(GROUPS["noise"])
     assert "mlp" in GROUPS["network"]
     assert {"pendulum", "inverted_pendulum", "inverted_double_pendulum", "reacher", "hopper", "halfcheetah",
@@ -100,3 +100,30 @@ def test_value_checks_name_the_key(override, key):
         validate(cfg)
     message = str(info.value)
     assert key in message and "\n" not in message
+
+
+def test_sac_defaults_are_the_sac_papers_and_select_no_noise():
+    cfg = compose_cfg(["algo=sac"])
+    algo = cfg.algo
+    assert (algo.lr_actor, algo.lr_critic, algo.lr_alpha, algo.batch_size) == (3e-4, 3e-4, 3e-4, 256)
+    assert (algo.gamma, algo.tau, algo.init_alpha, algo.n_critics) == (0.99, 0.005, 1.0, 2)
+    assert algo.autotune is True and algo.target_entropy is None
+    assert list(cfg.network.hidden_sizes) == [256, 256]
+    assert OmegaConf.select(cfg, "noise._target_") == "rl_cli.noise.NoNoise"
+    assert OmegaConf.select(compose_cfg(["algo=td3"]), "noise._target_") == "rl_cli.noise.GaussianNoise"
+
+
+def test_sac_optuna_search_space_composes():
+    from hydra import compose, initialize_config_dir
+
+    from rl_cli.paths import CONF_DIR as conf
+
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        cfg = compose(config_name="train", return_hydra_config=True,
+                      overrides=["algo=sac", "hparams_search=sac_optuna", "env=pendulum"])
+    sweeper = cfg.hydra.sweeper
+    assert sweeper.direction == "maximize" and sweeper.max_failure_rate == 1.0
+    assert set(sweeper.params) == {"algo.lr_actor", "algo.lr_critic", "algo.lr_alpha", "algo.tau",
+                                   "algo.batch_size"}
+    assert all(OmegaConf.select(cfg, key) is not None for key in sweeper.params)  # every searched key is SAC's
+

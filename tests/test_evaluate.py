@@ -15,7 +15,7 @@ from tensorboard.backend.event_processing.event_file_loader import EventFileLoad
 
 from rl_cli.runs import read_run
 
-from .conftest import TINY, eval_cli, run_cli
+from .conftest import TINY, eval_cli, run_cli, train_cli
 
 RL_EVAL = Path(sys.executable).parent / "rl-eval"
 # HalfCheetah never terminates early; 50-step episodes keep the video short but not trivial
@@ -111,4 +111,16 @@ def test_rl_eval_in_a_real_process(cheetah_run, tmp_path):
     assert result.stdout.strip().splitlines()[-1] == f"results: {tmp_path / 's.json'}"
     bad = subprocess.run([str(RL_EVAL), "episodes=0", f"run={cheetah_run}"], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.strip().splitlines() == ["error: episodes=0 is not allowed: must be >= 1"]
+
+
+def test_rl_eval_scores_and_films_a_sac_policy(tmp_path):
+    run = tmp_path / "sac"
+    trained = train_cli(*CHEETAH, "algo=sac", f"hydra.run.dir={run}")
+    assert trained.returncode == 0, trained.stderr
+    result = rl_eval(f"run={run}", "episodes=2", "video=true", "video_size=48")
+    assert result.returncode == 0, result.stderr
+    report = json.loads((run / "eval" / "last_step400_2ep_seed10000.json").read_text())
+    assert report["algo"] == "sac" and report["return_mean"] == read_run(run).final_return  # tanh(mean) policy
+    frames = [frame for frame in imageio.get_reader(report["video"])]
+    assert len(frames) == 51 and frames[0].shape == (48, 48, 3)
 

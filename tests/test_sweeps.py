@@ -24,7 +24,7 @@ from rl_cli.paths import CONF_DIR
 from rl_cli.runs import read_run
 from rl_cli.schema import JOB_DIRNAME_MAX, job_dirname
 
-from .conftest import RL_TRAIN, TINY, run_cli
+from .conftest import RL_TRAIN, TINY, report_cli, run_cli
 
 SWEEP_TINY = [o for o in TINY if not o.startswith("threads=")]  # the launcher decides the threads
 BIN = Path(sys.executable).parent
@@ -288,6 +288,14 @@ def test_a_sequential_sweep_of_all_three_algorithms_runs_every_job_after_a_faile
     index = assert_failed_jobs_recorded(sweep, result, {"1": "seed=-1", "3": "seed=-1", "5": "seed=-1"}, 3)
     finished = [read_run(sweep / row["dir"]) for row in index if row["status"] == "finished"]
     assert sorted(run.algo for run in finished) == ["ddpg", "sac", "td3"]  # the three algorithms in one sweep
+    for run in finished:  # HParams for each, SAC's own keys included
+        values, metrics = _hparams_events(run.path / "tb")
+        assert values["algo.name"] == run.algo and "hparams/final_return" in metrics
+        assert ("algo.lr_alpha" in values) == (run.algo == "sac")
+    reported = report_cli(str(sweep), "--out", str(tmp_path / "report"))
+    assert reported.returncode == 0, reported.stderr
+    variants = {row["variant"] for row in _rows(tmp_path / "report" / "report.csv")}
+    assert variants == {"ddpg", "td3", "sac"}
 
 
 def test_job_dirname_stays_short_flat_and_unique():
