@@ -19,7 +19,7 @@ import torch
 from rl_cli.checkpoint import FORMAT, load
 from rl_cli.rundir import LOCK_NAME, cut_csv
 
-from .conftest import REPO, TINY, eval_cli, report_cli, run_cli, train_cli
+from .conftest import REPO, TINY, eval_cli, report_cli, train_cli
 
 rl_train, rl_eval, rl_report = train_cli, eval_cli, report_cli
 
@@ -95,9 +95,10 @@ def test_a_second_process_on_the_same_directory_is_refused_while_the_first_runs(
     while not (run / "train.csv").exists():  # the first one holds the lock and writes
         assert first.poll() is None and time.monotonic() < deadline, first.communicate()
         time.sleep(0.05)
-    for args in (["resume=auto"], []):
-        second = run_cli([*TINY, "total_steps=600", f"hydra.run.dir={run}", *args], cwd=tmp_path)
+    for args in (["resume=auto"], []):  # in this process: the lock is tried well before the first run ends
+        second = rl_train(*TINY, "total_steps=600", f"hydra.run.dir={run}", *args)
         one_error_line(second, f"is in use by another rl-train (pid {first.pid})", code=2)
+    assert first.poll() is None  # the refusals came while the first run was still running
     assert first.wait(timeout=300) == 0, first.communicate()
     assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
 
