@@ -83,12 +83,16 @@ class GaussianActor(nn.Module):
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1.0)
         return mean, log_std
 
-    def sample(self, obs: Tensor, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
-        """a ~ pi(.|s) by reparameterisation (a = tanh(mean + std * eps)) and log pi(a|s), shape [B, 1]."""
+    def sample(self, obs: Tensor, generator: torch.Generator | None = None,
+               with_log_prob: bool = True) -> tuple[Tensor, Tensor | None]:
+        """a ~ pi(.|s) by reparameterisation (a = tanh(mean + std * eps)) and log pi(a|s), shape [B, 1].
+
+        ``with_log_prob=False`` (collecting, once per env step) skips the log-probability: the same draw, less work.
+        """
         mean, log_std = self(obs)
         eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         u = mean + log_std.exp() * eps
-        return torch.tanh(u), squashed_gaussian_log_prob(u, eps, log_std)
+        return torch.tanh(u), squashed_gaussian_log_prob(u, eps, log_std) if with_log_prob else None
 
     def deterministic(self, obs: Tensor) -> Tensor:
         """tanh(mean): the policy's mode, for evaluation."""

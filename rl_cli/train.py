@@ -25,7 +25,7 @@ from rl_cli.paths import CONF_DIR
 from rl_cli.rundir import RunDirLock, clean_temp_files, copy_logs, existing_run_files, start_logs_clean
 from rl_cli.runs import FAILURE_FILE, write_failure
 from rl_cli.schema import check_resume_compatible, register_schemas, validate, with_agent_target
-from rl_cli.signals import StopRequested
+from rl_cli.signals import GracefulStop, StopRequested
 
 register_schemas()
 
@@ -54,7 +54,6 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
     from rl_cli.build import build, build_checkpointer
     from rl_cli.checkpoint import resolve_resume
     from rl_cli.loop import train_loop
-    from rl_cli.signals import GracefulStop
 
     clean_temp_files(run_dir)
     resumable = resolve_resume(cfg.resume, run_dir, build_checkpointer(cfg, run_dir))

@@ -129,7 +129,6 @@ def test_a_refused_resume_of_another_run_leaves_the_target_as_it_was(change, fin
 
 def test_resuming_another_run_into_a_used_directory_is_refused_even_when_compatible(finished_run, tmp_path):
     target = copy_run(finished_run, tmp_path / "target")
-    (target / "eval.csv").write_text((target / "eval.csv").read_text() + "")  # same run, copied elsewhere
     other = copy_run(finished_run, tmp_path / "other")
     before = snapshot(target)
     one_error_line(rl_train(*TINY, "total_steps=600", f"resume={other}", f"hydra.run.dir={target}"),

@@ -81,7 +81,7 @@ class SACAgent(Agent):
     def explore(self, obs: np.ndarray, step: int) -> np.ndarray:
         """A sample of the policy itself (no added noise), from the agent's generator."""
         obs_t = self.obs_normalizer(torch.as_tensor(obs, dtype=torch.float32, device=self.device))
-        action, _ = self.actor.sample(obs_t, self.generator)
+        action, _ = self.actor.sample(obs_t, self.generator, with_log_prob=False)
         return action.cpu().numpy().astype(np.float32)
 
     @torch.no_grad()
