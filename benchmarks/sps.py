@@ -4,10 +4,12 @@ Each measurement runs in a fresh subprocess with the same env, network sizes, ba
 and the libraries alternate A/B/A/B so that machine noise hits both alike; medians and ratios are printed. It also
 times the GEMM floor (only the matrix products one TD3/DDPG update cannot avoid), the replay buffer's bytes per
 transition and resident memory for a 1M Humanoid-sized buffer, and rl_cli's scaling with batch, width and num_envs.
+rl_cli also runs with precision=bf16, at the default sizes and at 1024-1024 with batch 512 (against fp32 and SB3).
 
     python benchmarks/sps.py                # everything (needs the `bench` extra for SB3)
     python benchmarks/sps.py --quick        # fewer steps and repetitions
     python benchmarks/sps.py --algos sac --skip-scaling   # SAC beside SB3's SAC only
+    python benchmarks/sps.py --skip-bf16    # fp32 only (precision=bf16 is measured at default and 1024-1024 sizes)
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from rl_cli.threads import thread_defaults
 
 HERE = Path(__file__).resolve().parent
 ENV_ID = "Hopper-v5"
@@ -42,7 +46,7 @@ def _worker_rl_cli(args: argparse.Namespace) -> float:
         f"algo.batch_size={args.batch}", f"network.hidden_sizes=[{args.hidden},{args.hidden}]",
         f"eval.every={10 * (args.warmup + args.steps)}", "eval.episodes=1", "log.progress=false",
         f"log.every={args.steps // 4}", f"checkpoint.every={10 * (args.warmup + args.steps)}",
-        f"compile={str(args.compile).lower()}",
+        f"compile={str(args.compile).lower()}", f"precision={args.precision}",
     ]
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         cfg = compose(config_name="train", overrides=overrides)
@@ -111,8 +115,10 @@ def _worker_gemm_floor(args: argparse.Namespace) -> float:
     actor_step = actor_fwd + critic_fwd + input_grads(critic_fwd) + weight_grads(actor_fwd) + \
         input_grads(actor_fwd[1:])
 
+    dtype = torch.bfloat16 if args.precision == "bf16" else torch.float32
+
     def make(shapes):
-        return [(torch.randn(m, k), torch.randn(k, nn)) for m, k, nn in shapes]
+        return [(torch.randn(m, k, dtype=dtype), torch.randn(k, nn, dtype=dtype)) for m, k, nn in shapes]
 
     pairs_update, pairs_actor = make(every_update), make(actor_step)
 
@@ -158,11 +164,47 @@ WORKERS = {"rl_cli": _worker_rl_cli, "sb3": _worker_sb3, "gemm": _worker_gemm_fl
 
 
 # ----------------------------------------------------------------------------------------------- driver
+def _runs(values: list[float]) -> str:
+    return f"{statistics.median(values):.0f} (runs {', '.join(f'{v:.0f}' for v in values)})"
+
+
+def compare(algo: str, params: dict, args: argparse.Namespace, tmp: Path, label: str) -> dict[str, list[float]]:
+    """rl_cli fp32, rl_cli bf16 and SB3 alternating (A/B/C per repetition); prints medians, ratios, GEMM floors."""
+    variants = ["fp32"] + ([] if args.skip_bf16 else ["bf16"])
+    ours: dict[str, list[float]] = {v: [] for v in variants}
+    theirs: list[float] = []
+    for rep in range(args.reps):
+        for precision in variants:
+            run_dir = tmp / f"{label.strip()}{algo}_{precision}_{rep}"
+            ours[precision].append(measure("rl_cli", algo=algo, num_envs=1, run_dir=run_dir, precision=precision,
+                                           **params)[0])
+        if not args.skip_sb3:
+            theirs.append(measure("sb3", algo=algo, **params)[0])
+    fp32 = statistics.median(ours["fp32"])
+    line = f"{label}{algo}: rl_cli {_runs(ours['fp32'])} steps/s"
+    if theirs:
+        line += f" | SB3 {_runs(theirs)} | ratio {fp32 / statistics.median(theirs):.2f}x"
+    if "bf16" in ours:
+        bf16 = statistics.median(ours["bf16"])
+        line += f" | rl_cli bf16 {_runs(ours['bf16'])} = {bf16 / fp32:.2f}x fp32"
+    if algo != "sac":  # the floor model counts TD3/DDPG's matrix products
+        for precision in variants:
+            floor_s, info = measure("gemm", algo=algo, precision=precision, **params)
+            med = statistics.median(ours[precision])
+            line += (f" | {precision} GEMM floor {floor_s * 1e3:.2f} ms/update ({info['mflop']:.0f} MFLOP) = "
+                     f"{1 / floor_s:.0f} steps/s, rl_cli {precision} at {med * floor_s:.0%} of it")
+    print(line, flush=True)
+    return {**{f"rl_cli_{k}": v for k, v in ours.items()}, "sb3": theirs}
+
+
+
 def measure(kind: str, **kw) -> tuple[float, dict]:
     cmd = [sys.executable, __file__, "--worker", kind]
     for key, value in kw.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
+    # both libraries under the same thread count and the OpenMP wait policy rl_cli sets (rl_cli/threads.py)
     env = {**os.environ, "OMP_NUM_THREADS": str(kw.get("threads", 2))}
+    env.update(thread_defaults(env))
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"{kind} worker failed:\n{out.stderr[-3000:]}")
@@ -185,6 +227,10 @@ def main() -> None:
     parser.add_argument("--hidden", type=int, default=256)
     parser.add_argument("--num-envs", type=int, default=1)
     parser.add_argument("--compile", action="store_true")
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"], help="rl_cli's precision= (worker)")
+    parser.add_argument("--skip-bf16", action="store_true", help="leave out precision=bf16")
+    parser.add_argument("--wide-steps", type=int, default=400,
+                        help="learning steps per measurement at 1024-1024, batch 512 (bf16 against fp32 and SB3)")
     parser.add_argument("--run-dir", default="")
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--quick", action="store_true")
@@ -207,23 +253,12 @@ def main() -> None:
           f"hidden={args.hidden}x2, 1 update/step, learning phase {args.steps} steps after {args.warmup} warm-up")
     results: dict[str, dict] = {}
     for algo in args.algos.split(","):
-        ours, theirs = [], []
-        for rep in range(args.reps):
-            run_dir = tmp / f"{algo}_{rep}"
-            ours.append(measure("rl_cli", algo=algo, num_envs=1, run_dir=run_dir, **common)[0])
-            if not args.skip_sb3:
-                theirs.append(measure("sb3", algo=algo, **common)[0])
-        med = statistics.median(ours)
-        line = f"{algo}: rl_cli {med:.0f} steps/s (runs {', '.join(f'{v:.0f}' for v in ours)})"
-        if theirs:
-            med_sb3 = statistics.median(theirs)
-            line += f" | SB3 {med_sb3:.0f} (runs {', '.join(f'{v:.0f}' for v in theirs)}) | ratio {med / med_sb3:.2f}x"
-        if algo != "sac":  # the floor model counts TD3/DDPG's matrix products
-            floor_s, info = measure("gemm", algo=algo, **common)
-            line += (f" | GEMM floor {floor_s * 1e3:.2f} ms/update ({info['mflop']:.0f} MFLOP) = "
-                     f"{1 / floor_s:.0f} steps/s, rl_cli at {med * floor_s:.0%} of it")
-        print(line, flush=True)
-        results[algo] = {"rl_cli": ours, "sb3": theirs}
+        results[algo] = compare(algo, common, args, tmp, "")
+    if not args.skip_bf16:
+        wide = {**common, "hidden": 1024, "batch": 512, "steps": args.wide_steps}
+        print(f"wide: hidden 1024x2, batch 512, learning phase {args.wide_steps} steps", flush=True)
+        for algo in args.algos.split(","):
+            results[f"{algo}_wide"] = compare(algo, wide, args, tmp, "wide ")
 
     resident, info = measure("memory")
     per = info["nbytes"] / 1e6

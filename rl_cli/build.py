@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from rl_cli.logger import RunLogger
 from rl_cli.networks import Actor, CriticEnsemble, GaussianActor
 from rl_cli.noise import ExplorationNoise
 from rl_cli.normalizer import ObsNormalizer
+from rl_cli.precision import has_native_bf16
 from rl_cli.schema import SAC_AGENT, TD3_AGENT, with_agent_target
 
 ALLOWED_TARGET_PREFIX = "rl_cli."
@@ -124,6 +126,7 @@ def build_td3(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
         target_noise=algo.target_noise, target_noise_clip=algo.target_noise_clip, lr_actor=algo.lr_actor,
         lr_critic=algo.lr_critic, critic_weight_decay=algo.critic_weight_decay, reward_scale=algo.reward_scale,
         grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1, compile=cfg.compile, noise=noise,
+        precision=cfg.precision,
     )
 
 
@@ -141,7 +144,7 @@ def build_sac(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
         lr_alpha=algo.lr_alpha, init_alpha=algo.init_alpha, autotune=algo.autotune,
         target_entropy=algo.target_entropy, critic_weight_decay=algo.critic_weight_decay,
         reward_scale=algo.reward_scale, grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1,
-        compile=cfg.compile,
+        compile=cfg.compile, precision=cfg.precision,
     )
 
 
@@ -161,7 +164,8 @@ def build_agent(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.devic
 def build_policy(config: dict[str, Any], agent_state: dict[str, Any], obs_dim: int, act_dim: int,
                  device: str = "cpu") -> Agent:
     """A saved agent (weights and observation normaliser) from a checkpoint's config, for evaluation."""
-    cfg = OmegaConf.create({**with_agent_target(config), "compile": False})
+    # acting is fp32 in every precision (precision.py): only the updates use bf16
+    cfg = OmegaConf.create({**with_agent_target(config), "compile": False, "precision": "fp32"})
     agent = build_agent(cfg, obs_dim, act_dim, resolve_device(device))
     load_agent_state(agent, agent_state, "the checkpoint")
     return agent
@@ -210,6 +214,9 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     device = resolve_device(cfg.device)
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
+    if cfg.precision == "bf16" and not has_native_bf16(device):
+        print(f"warning: precision=bf16: this {device.type.upper()} has no native bf16 matrix units (AMX, "
+              "AVX512-BF16): they are emulated and slower than fp32", file=sys.stderr)
     seed_everything(cfg.seed)
     env_cfg = cfg.env
     kwargs = OmegaConf.to_container(env_cfg.kwargs, resolve=True)

@@ -1,5 +1,8 @@
 """Actor and critic-ensemble networks.
 
+Every network returns float32, also where its matrix products ran in bf16 (precision.py): what follows them
+(tanh, log-probabilities, targets, losses) is computed in fp32. In fp32 the cast is a no-op.
+
 The critics are one module whose weights carry a leading ensemble dimension, so all n critics run as batched matrix
 products and train with one optimiser step. Each member is initialised exactly like an independent ``nn.Linear``.
 """
@@ -54,7 +57,7 @@ class Actor(nn.Module):
         self.act_fn = _activation(activation)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return torch.tanh(self.out(hidden_features(obs, self.hidden, self.norms, self.act_fn)))
+        return torch.tanh(self.out(hidden_features(obs, self.hidden, self.norms, self.act_fn)).float())
 
 
 class GaussianActor(nn.Module):
@@ -79,7 +82,7 @@ class GaussianActor(nn.Module):
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """(mean, log_std) of u, each [B, act_dim]."""
         x = hidden_features(obs, self.hidden, self.norms, self.act_fn)
-        mean, raw = self.out(x).split(self.act_dim, dim=-1)
+        mean, raw = self.out(x).float().split(self.act_dim, dim=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1.0)
         return mean, log_std
 
@@ -164,7 +167,7 @@ class CriticEnsemble(nn.Module):
             if self.norms is not None:
                 x = self.norms[i](x)
             x = self.act_fn(x)
-        return self.layers[-1](x)
+        return self.layers[-1](x).float()
 
     def forward_frozen(self, obs: Tensor, act: Tensor) -> Tensor:
         """All critics Q_i(obs, act), [n, B, 1], with their parameters detached: gradients reach the action only."""
@@ -177,7 +180,7 @@ class CriticEnsemble(nn.Module):
                 norm = self.norms[i]
                 x = F.layer_norm(x, x.shape[-1:]) * norm.weight.detach() + norm.bias.detach()
             x = self.act_fn(x)
-        return x
+        return x.float()
 
     def q1_frozen(self, obs: Tensor, act: Tensor) -> Tensor:
         """Q_1(obs, act) with the critic's parameters detached: gradients flow to the action only.
@@ -193,4 +196,4 @@ class CriticEnsemble(nn.Module):
                 norm = self.norms[i]
                 x = F.layer_norm(x, x.shape[-1:]) * norm.weight[0].detach() + norm.bias[0].detach()
             x = self.act_fn(x)
-        return x
+        return x.float()

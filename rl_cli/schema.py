@@ -33,6 +33,13 @@ class Device(str, Enum):
     cuda = "cuda"
 
 
+class Precision(str, Enum):
+    """fp32 everywhere (the faithful default), or bf16 matrix products in the updates (rl_cli/precision.py)."""
+
+    fp32 = "fp32"
+    bf16 = "bf16"
+
+
 TD3_AGENT = "rl_cli.agents.td3.TD3Agent"
 SAC_AGENT = "rl_cli.agents.sac.SACAgent"
 
@@ -160,6 +167,7 @@ class TrainConfig:
     seed: int = 0
     device: Device = Device.auto
     threads: int | None = None
+    precision: Precision = Precision.fp32
     compile: bool = False
     total_steps: int = 1_000_000
     learning_starts: int = 25_000
@@ -311,7 +319,7 @@ def with_agent_target(config: dict[str, Any]) -> dict[str, Any]:
 
 
 # Keys that must match between a checkpoint and the run that resumes it; the rest (total_steps, eval, log,
-# checkpoint, device, threads, compile, resume) may change.
+# checkpoint, device, threads, precision, compile, resume) may change.
 RESUME_MUST_MATCH = ("seed", "algo", "network", "env", "noise", "learning_starts")
 
 

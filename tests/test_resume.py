@@ -25,6 +25,7 @@ CASES = {
     "td3-ou-3envs": ["env=pendulum", "algo=td3", "noise=ou", "env.num_envs=3"],
     "td3-hopper-mujoco": ["env=hopper", "algo=td3", "noise=gaussian"],
     "sac-pendulum": ["env=pendulum", "algo=sac"],
+    "td3-bf16": ["env=pendulum", "algo=td3", "precision=bf16"],
 }
 
 

@@ -24,6 +24,7 @@ from rl_cli.buffer import Batch
 from rl_cli.networks import CriticEnsemble, GaussianActor
 from rl_cli.normalizer import ObsNormalizer
 from rl_cli.optim import FlatAdam, flatten_parameters, soft_update
+from rl_cli.precision import matmul_precision
 
 
 class Temperature(nn.Module):
@@ -48,8 +49,9 @@ class SACAgent(Agent):
                  gamma: float, tau: float, lr_actor: float, lr_critic: float, lr_alpha: float,
                  init_alpha: float = 1.0, autotune: bool = True, target_entropy: float | None = None,
                  critic_weight_decay: float = 0.0, reward_scale: float = 1.0, grad_clip_norm: float | None = None,
-                 device: str | torch.device = "cpu", seed: int = 0, compile: bool = False):
+                 device: str | torch.device = "cpu", seed: int = 0, compile: bool = False, precision: str = "fp32"):
         self.device = torch.device(device)
+        self.matmuls = matmul_precision(self.device, precision)
         self.actor = actor.to(self.device)
         self.critic = critic.to(self.device)
         self.obs_normalizer = obs_normalizer.to(self.device)
@@ -113,10 +115,12 @@ class SACAgent(Agent):
         """Critic, actor and temperature updates, then the soft update of the critics."""
         obs = self.obs_normalizer(batch.obs)
         next_obs = self.obs_normalizer(batch.next_obs)
-        y = self.td_target(batch.rew, next_obs, batch.terminated)
-        critic_loss, q_mean = self.critic_loss(obs, batch.act, y)
+        with self.matmuls():  # forwards only: backward and optimiser steps run outside autocast
+            y = self.td_target(batch.rew, next_obs, batch.terminated)
+            critic_loss, q_mean = self.critic_loss(obs, batch.act, y)
         self.critic_opt.step(critic_loss)
-        actor_loss, log_prob = self.actor_loss(obs)
+        with self.matmuls():
+            actor_loss, log_prob = self.actor_loss(obs)
         self.actor_opt.step(actor_loss)
         metrics = {"critic_loss": critic_loss.detach(), "q_mean": q_mean, "target_q_mean": y.mean(),
                    "actor_loss": actor_loss.detach(), "entropy": -log_prob.detach().mean(), "alpha": self.alpha[0]}

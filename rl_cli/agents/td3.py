@@ -25,6 +25,7 @@ from rl_cli.networks import Actor, CriticEnsemble
 from rl_cli.noise import ExplorationNoise, NoNoise
 from rl_cli.normalizer import ObsNormalizer
 from rl_cli.optim import FlatAdam, flatten_parameters, soft_update
+from rl_cli.precision import matmul_precision
 
 
 class TD3Agent(Agent):
@@ -38,8 +39,9 @@ class TD3Agent(Agent):
                  lr_actor: float, lr_critic: float, critic_weight_decay: float = 0.0,
                  reward_scale: float = 1.0, grad_clip_norm: float | None = None,
                  device: str | torch.device = "cpu", seed: int = 0, compile: bool = False,
-                 noise: ExplorationNoise | None = None):
+                 noise: ExplorationNoise | None = None, precision: str = "fp32"):
         self.device = torch.device(device)
+        self.matmuls = matmul_precision(self.device, precision)
         self.noise = noise if noise is not None else NoNoise(1, actor.out.out_features, seed)
         self.actor = actor.to(self.device)
         self.critic = critic.to(self.device)
@@ -108,13 +110,15 @@ class TD3Agent(Agent):
         """One critic update, and the delayed actor + target update when it is due."""
         obs = self.obs_normalizer(batch.obs)
         next_obs = self.obs_normalizer(batch.next_obs)
-        y = self.td_target(batch.rew, next_obs, batch.terminated)
-        critic_loss, q_mean = self.critic_loss(obs, batch.act, y)
+        with self.matmuls():  # forwards only: backward and optimiser steps run outside autocast
+            y = self.td_target(batch.rew, next_obs, batch.terminated)
+            critic_loss, q_mean = self.critic_loss(obs, batch.act, y)
         self.critic_opt.step(critic_loss)
         self.updates += 1
         metrics = {"critic_loss": critic_loss.detach(), "q_mean": q_mean, "target_q_mean": y.mean()}
         if self.updates % self.policy_delay == 0:
-            actor_loss = self.actor_loss(obs)
+            with self.matmuls():
+                actor_loss = self.actor_loss(obs)
             self.actor_opt.step(actor_loss)
             soft_update(self.actor_target_params, self.actor_opt.params, self.tau)
             soft_update(self.critic_target_params, self.critic_opt.params, self.tau)
