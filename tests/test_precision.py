@@ -9,8 +9,8 @@ import torch
 from rl_cli import build as build_module
 from rl_cli.agents.sac import SACAgent
 from rl_cli.agents.td3 import TD3Agent
-from rl_cli.build import build_agent
 from rl_cli.buffer import Batch
+from rl_cli.build import build_agent
 
 from .conftest import TINY, compose_cfg, train_cli
 

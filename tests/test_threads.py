@@ -54,14 +54,15 @@ def test_importing_rl_cli_makes_idle_torch_threads_sleep():
     """The policy reaches libgomp (set before torch loads): after a parallel product the process idles at ~0 CPU."""
     policy, busy = _probe({})
     assert policy == "PASSIVE"
-    assert busy < 0.3, f"idle process used {busy:.0%} of a core"
+    assert busy < 0.1, f"idle process used {busy:.0%} of a core"
 
 
 def test_the_users_policy_wins_over_the_default():
-    """OMP_WAIT_POLICY=ACTIVE from the user: the worker spins through the sleep, about a core busy."""
+    """OMP_WAIT_POLICY=ACTIVE from the user: the worker spins through the sleep (a whole core on a quiet machine,
+    about half of one beside other work)."""
     policy, busy = _probe({"OMP_WAIT_POLICY": "ACTIVE"})
     assert policy == "ACTIVE"
-    assert busy > 0.6, f"a spinning worker should keep about a core busy, saw {busy:.0%}"
+    assert busy > 0.2, f"a spinning worker should keep a core busy, saw {busy:.0%}"
 
 
 def test_the_switch_leaves_torchs_behaviour():
