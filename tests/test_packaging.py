@@ -8,9 +8,12 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 from .conftest import REPO, TINY, run_cli
 
 
+@pytest.mark.slow  # builds and installs a wheel into a new venv (tens of seconds): make test, not make test-fast
 def test_wheel_carries_configs_and_runs_outside_the_repo(tmp_path):
     wheels = tmp_path / "wheels"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "-w", str(wheels), str(REPO)],

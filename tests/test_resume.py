@@ -53,7 +53,12 @@ def column(path: Path, index: int = 0) -> list[str]:
     return [line.split(",")[index] for line in path.read_text().splitlines()[1:]]
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
+# two cases in make test-fast, every case in make test (each one runs two real processes for ~10 s)
+FAST_CASES = {"td3-gaussian", "sac-pendulum"}
+
+
+@pytest.mark.parametrize("case", [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
+                                  for c in sorted(CASES)])
 def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
     args = [*BASE, *CASES[case]]
     ref, cut = tmp_path / "ref", tmp_path / "cut"

@@ -26,6 +26,9 @@ from rl_cli.schema import JOB_DIRNAME_MAX, job_dirname
 
 from .conftest import RL_TRAIN, TINY, report_cli, run_cli
 
+# the launcher and sweeper plugins against real processes (tens of seconds each): in make test, not make test-fast
+HEAVY = pytest.mark.slow
+
 SWEEP_TINY = [o for o in TINY if not o.startswith("threads=")]  # the launcher decides the threads
 BIN = Path(sys.executable).parent
 
@@ -73,11 +76,13 @@ def joblib_sweep(tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
     return _sweep_dir(root), result
 
 
+@HEAVY
 def test_joblib_sweep_records_failed_jobs_and_runs_the_rest(joblib_sweep):
     sweep, result = joblib_sweep
     assert_failed_jobs_recorded(sweep, result, {"2": "seed=-1 is not allowed", "5": "seed=-1 is not allowed"}, 4)
 
 
+@HEAVY
 def test_joblib_sweep_gives_readable_run_dirs_and_an_index(joblib_sweep):
     sweep, _ = joblib_sweep
     jobs = _job_dirs(sweep)
@@ -97,6 +102,7 @@ def test_joblib_sweep_gives_readable_run_dirs_and_an_index(joblib_sweep):
     assert combos == {(f"algo={a}", f"seed={s}") for a in ("td3", "ddpg") for s in (0, 1)}
 
 
+@HEAVY
 def test_joblib_jobs_run_in_parallel_and_share_the_cores(joblib_sweep):
     sweep, result = joblib_sweep
     share = max(1, (os.cpu_count() or 1) // 2)
@@ -162,6 +168,7 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
+@HEAVY
 def test_ray_launcher_against_a_local_ray_cluster_on_loopback(tmp_path, joblib_sweep):
     # Ray runs its workers at nice 15: on a busy machine they crawl (4 steps/s instead of 100); keep them at 0
     env = {**os.environ, "RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0", "RAY_worker_niceness": "0"}
@@ -192,6 +199,7 @@ def test_ray_launcher_against_a_local_ray_cluster_on_loopback(tmp_path, joblib_s
         assert run.eval_returns == joblib_runs[("td3", run.seed)].eval_returns
 
 
+@HEAVY
 def test_submitit_local_requeues_a_preempted_job_which_resumes(tmp_path):
     args = ["-m", "hydra/launcher=submitit", "resume=auto", "env=pendulum", "algo.gamma=0.99,1.5", "total_steps=3000",
             "learning_starts=200", "algo.batch_size=64", "eval.every=1000", "eval.episodes=2", "log.every=500",
@@ -224,6 +232,7 @@ def test_submitit_local_requeues_a_preempted_job_which_resumes(tmp_path):
     assert run.eval_steps == [1000, 2000, 3000] and run.status == "finished"
 
 
+@HEAVY
 def test_optuna_search_maximises_the_returned_eval_return(tmp_path):
     tiny = [o for o in TINY if not o.startswith(("algo.batch_size", "learning_starts", "total_steps", "eval.every",
                                                   "checkpoint.every"))]
@@ -263,6 +272,7 @@ hydra:
 """
 
 
+@HEAVY
 def test_optuna_records_a_failed_trial_and_the_study_goes_on(tmp_path):
     preset = yaml.safe_load((CONF_DIR / "hparams_search" / "td3_optuna.yaml").read_text())
     assert preset["hydra"]["sweeper"]["max_failure_rate"] == 1.0  # what lets a study outlive a failed trial
