@@ -99,3 +99,14 @@ def report_cli(*args: str) -> CliResult:
 
     return run_in_process(lambda: cli(), "rl-report", args)
 
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Longest first: the learning runs, then the other slow tests, then the rest, so that under pytest-xdist no
+    worker starts a minutes-long run while the other has nothing left to do."""
+    def rank(item: pytest.Item) -> int:
+        if item.get_closest_marker("slow") is None:
+            return 2
+        return 0 if item.path.name == "test_learning.py" else 1
+
+    items.sort(key=rank)

@@ -5,9 +5,10 @@ on Pendulum-v1 after 10k steps; TD3 holds InvertedPendulum-v5 at 1000 from 30k s
 SAC on Pendulum-v1 after 10k steps, checked by hand for seeds 0, 1 and 2 (-110, -132, -120; the test runs seed 0):
 rl-train algo=sac env=pendulum seed=<s> total_steps=10000 learning_starts=1000 eval.every=10000 eval.episodes=10.
 
-They run in this process with torch's default thread count, one after another: a different thread count splits the
-matrix products differently and makes a different run (TD3 seed 0 with threads=1 ends at -379 on Pendulum, one of
-its ten evaluation episodes never swinging up), and runs side by side on two cores were slower in total.
+They run in the pytest process (an xdist worker, beside the other tests) with torch's default thread count: a
+different thread count splits the matrix products differently and makes a different run (TD3 seed 0 with threads=1
+ends at -379 on Pendulum, one of its ten evaluation episodes never swinging up). The OpenMP wait policy
+(rl_cli/threads.py) changes only the speed, not the numbers.
 """
 
 from __future__ import annotations
@@ -24,12 +25,7 @@ PENDULUM = ["env=pendulum", "seed=0", "total_steps=10000", "learning_starts=1000
             "eval.episodes=10", "log.progress=false"]
 
 
-@pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
-def test_pendulum_10k_steps(algo, tmp_path):
-    final = train(compose_cfg([*PENDULUM, f"algo={algo}"]), run_dir=tmp_path)
-    assert final >= -250, f"{algo} on Pendulum-v1 reached {final:.1f} after 10k steps"
-
-
+# the longest run first: under pytest-xdist it then overlaps the rest of the suite (conftest orders slow first)
 def test_td3_inverted_pendulum_within_40k_steps(tmp_path):
     cfg = compose_cfg(["experiment=quickstart", "seed=0", "total_steps=40000", "eval.every=5000",
                        "eval.episodes=10", "log.progress=false"])
@@ -37,3 +33,9 @@ def test_td3_inverted_pendulum_within_40k_steps(tmp_path):
     rows = (tmp_path / "eval.csv").read_text().splitlines()[1:]
     returns = [float(row.split(",")[2]) for row in rows]
     assert max(returns) >= 950, f"TD3 on InvertedPendulum-v5 eval returns: {returns}"
+
+
+@pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
+def test_pendulum_10k_steps(algo, tmp_path):
+    final = train(compose_cfg([*PENDULUM, f"algo={algo}"]), run_dir=tmp_path)
+    assert final >= -250, f"{algo} on Pendulum-v1 reached {final:.1f} after 10k steps"
