@@ -8,7 +8,8 @@ TORCH_INDEX ?=
 EXTRAS      ?= dev
 TRAIN_ARGS  ?= experiment=quickstart
 PYTEST_ARGS ?=
-# the tests run in this many pytest-xdist processes (2 fills this project's 2-core machine; 0 runs them in one)
+# the tests run in this many pytest-xdist processes (2 fills this project's 2-core machine; 0 runs them in one);
+# worksteal lets an idle worker take tests queued on the busy one
 TEST_WORKERS ?= 2
 BENCHMARK_ARGS ?=
 
@@ -38,10 +39,10 @@ train: venv
 	$(BIN)/rl-train $(TRAIN_ARGS)
 
 test: venv
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal $(PYTEST_ARGS)
 
 test-fast: venv
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal -m "not slow" $(PYTEST_ARGS)
 
 lint: venv
 	$(BIN)/ruff check .
