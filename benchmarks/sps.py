@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from rl_cli.threads import thread_defaults
+import rl_cli.threads  # noqa: F401  (sets rl_cli's OpenMP wait policy in os.environ; both libraries' workers inherit it)
 
 HERE = Path(__file__).resolve().parent
 ENV_ID = "Hopper-v5"
@@ -202,9 +202,8 @@ def measure(kind: str, **kw) -> tuple[float, dict]:
     cmd = [sys.executable, __file__, "--worker", kind]
     for key, value in kw.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
-    # both libraries under the same thread count and the OpenMP wait policy rl_cli sets (rl_cli/threads.py)
+    # both libraries under the same thread count and the OpenMP wait policy rl_cli set on import (rl_cli/threads.py)
     env = {**os.environ, "OMP_NUM_THREADS": str(kw.get("threads", 2))}
-    env.update(thread_defaults(env))
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"{kind} worker failed:\n{out.stderr[-3000:]}")

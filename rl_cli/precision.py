@@ -14,8 +14,6 @@ from contextlib import AbstractContextManager
 
 import torch
 
-PRECISIONS = ("fp32", "bf16")
-
 
 def matmul_precision(device: torch.device, precision: str) -> Callable[[], AbstractContextManager]:
     """A factory of contexts to run network forwards in: bf16 autocast, or nothing for fp32."""

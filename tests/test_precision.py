@@ -65,7 +65,6 @@ def test_bf16_targets_and_losses_are_fp32_on_the_networks_fp32_outputs(algo):
         q = agent.critic(data.obs, data.act)
         assert q.dtype == torch.float32
         if algo == "td3":
-            torch.manual_seed(0)
             y = agent.td_target(data.rew, data.next_obs, data.terminated)
             action = agent.actor_target(data.next_obs)
             assert action.dtype == torch.float32
