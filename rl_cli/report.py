@@ -197,12 +197,19 @@ def report(paths: list[Path], out: Path | None, confidence: float = 0.95, resamp
         out = Path(paths[0])
     check_out_dir(out)
     all_runs = find_runs(paths)
+    if not any(r.eval_steps and not r.mixed for r in all_runs):
+        raise ConfigError(f"{', '.join(map(str, paths))}: no run has an evaluation row yet")
+    return write_report(all_runs, out, confidence, resamples)
+
+
+def write_report(all_runs: list[RunRecord], out: Path, confidence: float = 0.95, resamples: int = 2000) -> Path:
+    """The report of runs already read (rl-report's, or records kept elsewhere such as the MuJoCo benchmark's)."""
     notes = [problem for r in all_runs for problem in r.problems]
     notes += [f"rows of two runs in one eval.csv, left out: {r.path}" for r in all_runs if r.mixed]
     notes += [f"no evaluation yet, left out: {r.path}" for r in all_runs if not r.eval_steps and not r.mixed]
     runs = [r for r in all_runs if r.eval_steps and not r.mixed]
     if not runs:
-        raise ConfigError(f"{', '.join(map(str, paths))}: no run has an evaluation row yet")
+        raise ConfigError("no run has an evaluation row yet")
     groups = group_runs(runs)
     notes += check_runs(runs, groups)
     rows = table_rows(groups, confidence, resamples)

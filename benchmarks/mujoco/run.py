@@ -1,128 +1,438 @@
-"""MuJoCo learning benchmark against the TD3 paper (Fujimoto et al. 2018), through rl-train's own multirun.
+"""MuJoCo learning benchmark, advanced run by run from a committed queue (queue.csv), beside other work.
 
-    python benchmarks/mujoco/run.py                      # TD3 then DDPG, Hopper + HalfCheetah, seeds 0-2, 300k
-    python benchmarks/mujoco/run.py --algos td3 --jobs 2  # TD3 only
-    python benchmarks/mujoco/run.py --algos ddpg --seeds 0,1  # DDPG with fewer seeds
-    python benchmarks/mujoco/run.py --algos sac          # SAC, Hopper + HalfCheetah, seeds 0-2, 300k
-    python benchmarks/mujoco/run.py --report-only        # rebuild the report from what has run so far
+    python benchmarks/mujoco/run.py --next --minutes 90   # start the next runs that fit in 90 minutes (detached)
+    python benchmarks/mujoco/run.py --status              # the queue: recorded, running/unfinished, pending
+    python benchmarks/mujoco/run.py --pause               # SIGSTOP the running jobs (while timing something else)
+    python benchmarks/mujoco/run.py --unpause             # SIGCONT them
+    python benchmarks/mujoco/run.py --collect             # record finished runs, rebuild report, tables, README
 
-Settings are the paper's (the defaults: the seed's hyper-parameter table, 25k uniform warm-up steps, 10
-deterministic eval episodes every 5k steps). The sweep lives in a fixed directory with resume=auto and frequent
-checkpoints, so running the same command again continues every unfinished run where it stopped. Each algorithm is
-its own sweep in ``<sweep-dir>/<algo>``, so the algorithms may run with different seed lists. Results (rl-report over
-every finished run of all sweeps, each run's eval.csv, the table beside the paper's numbers) are copied to
-benchmarks/mujoco/results/.
+Each queue row is one cell (algorithm, task, seed, extra overrides): one ``rl-train`` run of 300k steps with the
+algorithm's defaults, 10 deterministic eval episodes every 5k steps, one torch thread, ``resume=auto`` and a
+checkpoint every 10k steps, in its own run directory ``outputs/benchmark/mujoco/<name>/<env>_seed<N>`` (so a
+survived unfinished run continues where it stopped). ``--next`` skips every cell recorded under
+``results/runs/``, plans the rest in queue order onto two joblib jobs, keeps only those that finish within the
+minutes given at the measured rate, and starts a detached driver (its pid and log are in the sweep directory).
+``--collect`` merges: it adds or updates the records of finished local runs and never removes one, and builds the
+report and tables from the recorded CSVs only, so they do not depend on which runs this machine holds.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import platform
-import shutil
+import re
+import signal
+import statistics
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 RESULTS = HERE / "results"
+RECORDS = RESULTS / "runs"
+LEDGER = RESULTS / "runs.csv"
+QUEUE = HERE / "queue.csv"
+SWEEP = REPO / "outputs" / "benchmark" / "mujoco"
 BIN = Path(sys.executable).parent
+STEPS = 300_000
+CHECKPOINT_EVERY = 10_000
+LEDGER_FIELDS = ("record", "name", "algo", "env_id", "seed", "steps", "final_return", "commits", "host", "cpus",
+                 "python", "started", "finished", "wall_s", "median_sps", "command")
 
-# Seed-mean TD3 return of the paper's published curves (10 seeds), as quoted in the issue
-PAPER_TD3 = {"Hopper-v5": {100_000: 660, 300_000: 2410}, "HalfCheetah-v5": {100_000: 5513, 300_000: 7697}}
-# Published SAC at 300k steps on the v4 tasks (10 seeds; the SAC baseline SimbaV2's authors publish), per issue 13
-PUBLISHED_SAC_300K = {"Hopper-v5": 2160, "HalfCheetah-v5": 8593}
-
-
-def sweep_command(args: argparse.Namespace, algo: str) -> list[str]:
-    return [str(BIN / "rl-train"), "-m", "hydra/launcher=parallel", f"hydra.launcher.n_jobs={args.jobs}",
-            f"algo={algo}", f"env={args.envs}", f"seed={args.seeds}", f"total_steps={args.steps}",
-            f"checkpoint.every={args.checkpoint_every}", "resume=auto", "log.progress=false",
-            f"hydra.sweep.dir={args.sweep_dir / algo}"]
-
-
-def eval_at(run, step: int) -> float | None:
-    """The run's eval return at ``step`` (None if it never evaluated there)."""
-    returns = dict(zip(run.eval_steps, run.eval_returns, strict=True))
-    return returns.get(step)
+# Seed-mean returns the README's table sits beside. TD3 paper: v1 tasks, 10 seeds (Fujimoto et al. 2018).
+PAPER_TD3_300K = {"HalfCheetah-v5": 7697, "Hopper-v5": 2410, "Walker2d-v5": 3335, "Ant-v5": 1953}
+PAPER_TD3_100K = {"HalfCheetah-v5": 5513, "Hopper-v5": 660}
+# SAC on the v4 tasks, 10 seeds, at 300k: the SAC baseline SimbaV2's authors publish
+PUBLISHED_SAC_300K = {"HalfCheetah-v5": 8593, "Hopper-v5": 2160, "Walker2d-v5": 2470, "Ant-v5": 3532,
+                      "Humanoid-v5": 3015}
+# The seed article's "typical performance" table (section 3.2; no step budget given): DDPG, TD3, SAC
+ARTICLE_TYPICAL = {"HalfCheetah-v5": (8000, 10000, 11000), "Ant-v5": (1000, 4500, 5500),
+                   "Walker2d-v5": (2000, 4500, 5000), "Humanoid-v5": (500, 5000, 6000)}
+ALGO_COLUMNS = ("ddpg", "td3", "sac")
+TABLE_START, TABLE_END = "<!-- mujoco-table:start -->", "<!-- mujoco-table:end -->"
 
 
-def train_hours(path: Path) -> float:
-    """The run's in-loop wall time (train.csv's last time_s; a resumed run counts from its resume)."""
-    with open(path / "train.csv", newline="") as handle:
-        rows = list(csv.DictReader(handle))
-    return float(rows[-1]["time_s"]) / 3600 if rows else 0.0
+@dataclass(frozen=True)
+class Cell:
+    """One queued run: ``name`` labels its record (the algorithm, or a variant such as td3-nstep3)."""
+
+    name: str
+    algo: str
+    env: str
+    seed: int
+    overrides: tuple[str, ...]
+    minutes: float  # a guess at two jobs on two cores, used until a run of the same algorithm and task is measured
+
+    @property
+    def env_id(self) -> str:
+        text = (REPO / "conf" / "env" / f"{self.env}.yaml").read_text()
+        return re.search(r"^id:\s*(\S+)", text, re.M).group(1)
+
+    @property
+    def record(self) -> Path:
+        return RECORDS / f"{self.name}_{self.env_id}_seed{self.seed}.csv"
+
+    @property
+    def run_dir(self) -> Path:
+        return SWEEP / self.name / f"{self.env}_seed{self.seed}"
+
+    def command(self) -> list[str]:
+        return [str(BIN / "rl-train"), f"algo={self.algo}", f"env={self.env}", f"seed={self.seed}", "threads=1",
+                f"total_steps={STEPS}", f"checkpoint.every={CHECKPOINT_EVERY}", "resume=auto",
+                "log.progress=false", f"hydra.run.dir={self.run_dir}", *self.overrides]
+
+    def label(self) -> str:
+        return f"{self.name} {self.env_id} seed {self.seed}"
 
 
-def collect(args: argparse.Namespace, wall_s: float | None, commands: list[list[str]]) -> None:
-    sys.path.insert(0, str(REPO))
-    from rl_cli.report import report
-    from rl_cli.runs import find_runs
+def read_queue(path: Path = QUEUE) -> list[Cell]:
+    with open(path, newline="") as handle:
+        return [Cell(row["name"], row["algo"], row["env"], int(row["seed"]), tuple(row["overrides"].split()),
+                     float(row["minutes"])) for row in csv.DictReader(handle)]
 
-    everything = find_runs(sorted(p for p in args.sweep_dir.iterdir() if p.is_dir()))
-    runs = [r for r in everything if r.status == "finished"]
-    waiting = [r for r in everything if r.status != "finished"]
-    if not runs:
-        print("no finished run yet", file=sys.stderr)
+
+def checkpoint_step(run_dir: Path) -> int:
+    """The newest checkpoint's step in a local run dir (0 when none): where ``resume=auto`` continues."""
+    steps = [int(m.group(1)) for p in (run_dir / "checkpoints").glob("step_*.pt")
+             if (m := re.fullmatch(r"step_(\d+)\.pt", p.name))]
+    return max(steps, default=0)
+
+
+def train_rows(run_dir: Path) -> list[dict[str, str]]:
+    path = run_dir / "train.csv"
+    if not path.is_file():
+        return []
+    with open(path, newline="") as handle:
+        return [row for row in csv.DictReader(handle) if row.get("time_s") and row.get("step")]
+
+
+def learning_seconds_per_step(run_dir: Path, learning_starts: int = 25_000) -> float | None:
+    """Wall seconds per env step after the warm-up, evaluations included, over the run's last resume segment."""
+    rows = train_rows(run_dir)
+    segment: list[dict[str, str]] = []
+    for row in rows:  # time_s restarts on resume: keep the rows after the last restart
+        if segment and float(row["time_s"]) < float(segment[-1]["time_s"]):
+            segment = []
+        segment.append(row)
+    segment = [r for r in segment if int(r["step"]) > learning_starts + 5000]
+    if len(segment) < 5:
+        return None
+    first, last = segment[0], segment[-1]
+    return (float(last["time_s"]) - float(first["time_s"])) / (int(last["step"]) - int(first["step"]))
+
+
+def read_ledger() -> dict[str, dict[str, str]]:
+    if not LEDGER.is_file():
+        return {}
+    with open(LEDGER, newline="") as handle:
+        return {row["record"]: row for row in csv.DictReader(handle)}
+
+
+def estimated_minutes(cell: Cell, ledger: dict[str, dict[str, str]]) -> tuple[float, str]:
+    """(minutes left for the cell, where the rate came from): a local run of the same algorithm and task, else
+    the recorded runs' median steps/s, else the queue's guess."""
+    left = STEPS - checkpoint_step(cell.run_dir)
+    for run_dir in [cell.run_dir, *sorted((SWEEP / cell.name).glob(f"{cell.env}_seed*"))]:
+        rate = learning_seconds_per_step(run_dir)
+        if rate is not None:
+            return left * rate / 60, f"measured here ({run_dir.name})"
+    recorded = [float(r["wall_s"]) / float(r["steps"]) for r in ledger.values()
+                if r["name"] == cell.name and r["env_id"] == cell.env_id and r["wall_s"] and r["steps"]]
+    if recorded:
+        return left * statistics.median(recorded) / 60, f"recorded wall time of {len(recorded)} run(s)"
+    return cell.minutes * left / STEPS, "queue guess"
+
+
+def plan(cells: list[Cell], minutes: float, jobs: int, ledger: dict[str, dict[str, str]]) -> list[list[Cell]]:
+    """Cells in queue order onto ``jobs`` slots, each to the slot free first; a cell that would not finish within
+    ``minutes`` is left for later (a shorter one after it may still fit)."""
+    slots: list[list[Cell]] = [[] for _ in range(jobs)]
+    busy = [0.0] * jobs
+    for cell in cells:
+        needed, _ = estimated_minutes(cell, ledger)
+        slot = busy.index(min(busy))
+        if busy[slot] + needed <= minutes:
+            slots[slot].append(cell)
+            busy[slot] += needed
+    return [s for s in slots if s]
+
+
+def pending(cells: list[Cell]) -> list[Cell]:
+    return [c for c in cells if not c.record.is_file()]
+
+
+# ---------------------------------------------------------------- the detached driver and its control
+
+
+def driver_pid() -> int | None:
+    """The running driver's pid (None when none runs: no pid file, or its process is gone)."""
+    path = SWEEP / "driver.pid"
+    if not path.is_file():
+        return None
+    pid = int(path.read_text().split()[0])
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    return pid
+
+
+def git_commit() -> str:
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True)
+    dirty = subprocess.run(["git", "status", "--porcelain", "--", "rl_cli", "conf"], cwd=REPO,
+                           capture_output=True, text=True).stdout.strip()
+    return head.stdout.strip() + ("+dirty" if dirty else "")
+
+
+def run_cell(cell: Cell) -> int:
+    """Run (or continue) one cell, noting each segment's commit, host and wall time in ``benchmark.json``."""
+    cell.run_dir.mkdir(parents=True, exist_ok=True)
+    meta_path = cell.run_dir / "benchmark.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {"segments": []}
+    segment = {"commit": git_commit(), "host": platform.node(), "cpus": os.cpu_count(),
+               "python": platform.python_version(), "from_step": checkpoint_step(cell.run_dir),
+               "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "command": " ".join(cell.command()[1:])}
+    meta["segments"].append(segment)
+    meta_path.write_text(json.dumps(meta, indent=1))
+    started = time.perf_counter()
+    print(f"start {cell.label()}: {segment['command']}", flush=True)
+    with open(cell.run_dir / "benchmark.log", "a") as log:
+        code = subprocess.run(cell.command(), cwd=REPO, stdout=log, stderr=subprocess.STDOUT).returncode
+    segment.update(ended=time.strftime("%Y-%m-%d %H:%M:%S %Z"), wall_s=round(time.perf_counter() - started),
+                   rc=code)
+    meta_path.write_text(json.dumps(meta, indent=1))
+    print(f"end {cell.label()}: exit {code} after {segment['wall_s']} s", flush=True)
+    return code
+
+
+def drive(plan_file: Path) -> None:
+    """The detached driver: each slot's cells one after another, the slots in parallel (joblib threads: each
+    job is a subprocess, so threads suffice)."""
+    from joblib import Parallel, delayed
+
+    slots = [[Cell(**{**c, "overrides": tuple(c["overrides"])}) for c in slot]
+             for slot in json.loads(plan_file.read_text())]
+    Parallel(n_jobs=len(slots), backend="threading")(delayed(lambda s: [run_cell(c) for c in s])(s) for s in slots)
+    print("driver done", flush=True)
+
+
+def start_next(minutes: float, jobs: int) -> None:
+    pid = driver_pid()
+    if pid is not None:
+        sys.exit(f"error: a benchmark driver already runs (pid {pid}); --status shows it, --collect when it ends")
+    ledger = read_ledger()
+    todo = pending(read_queue())
+    if not todo:
+        print("the queue is done: every cell is recorded")
         return
-    shutil.rmtree(RESULTS / "runs", ignore_errors=True)
-    (RESULTS / "runs").mkdir(parents=True)
+    slots = plan(todo, minutes, jobs, ledger)
+    if not slots:
+        first, source = estimated_minutes(todo[0], ledger)
+        sys.exit(f"error: --minutes {minutes:g} fits no run (the next, {todo[0].label()}, needs ~{first:.0f} min, "
+                 f"{source})")
+    SWEEP.mkdir(parents=True, exist_ok=True)
+    plan_file = SWEEP / "plan.json"
+    plan_file.write_text(json.dumps([[{**c.__dict__, "overrides": list(c.overrides)} for c in s] for s in slots]))
+    for number, slot in enumerate(slots):
+        for cell in slot:
+            needed, source = estimated_minutes(cell, ledger)
+            step = checkpoint_step(cell.run_dir)
+            start = f", continues from step {step}" if step else ""
+            print(f"job {number}: {cell.label()} ~{needed:.0f} min ({source}){start}")
+    with open(SWEEP / "driver.log", "a") as log:
+        process = subprocess.Popen([sys.executable, __file__, "--drive", str(plan_file)], cwd=REPO, stdout=log,
+                                   stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+    (SWEEP / "driver.pid").write_text(f"{process.pid}\n")
+    print(f"driver pid {process.pid} (process group {process.pid}); log {SWEEP / 'driver.log'}; "
+          f"--pause / --unpause stop and continue it, --collect records what finished")
+
+
+def signal_driver(sig: signal.Signals) -> None:
+    pid = driver_pid()
+    if pid is None:
+        sys.exit("error: no benchmark driver is running")
+    os.killpg(pid, sig)  # the driver leads its own process group; its rl-train jobs are in it
+    print(f"sent {sig.name} to process group {pid}")
+
+
+# ---------------------------------------------------------------- collecting and reporting
+
+
+def median_sps(run_dir: Path) -> str:
+    values = [float(r["sps"]) for r in train_rows(run_dir) if r.get("sps") and int(r["step"]) > 26_000]
+    return f"{statistics.median(values):.0f}" if values else ""
+
+
+def ledger_row(cell: Cell, run) -> dict[str, str]:
+    meta_path = cell.run_dir / "benchmark.json"
+    segments = json.loads(meta_path.read_text())["segments"] if meta_path.is_file() else []
+    walls = [s["wall_s"] for s in segments if "wall_s" in s]
+    first = segments[0] if segments else {}
+    return {"record": cell.record.name, "name": cell.name, "algo": cell.algo, "env_id": cell.env_id,
+            "seed": str(cell.seed), "steps": str(run.last_step), "final_return": f"{run.final_return:.1f}",
+            "commits": " ".join(dict.fromkeys(s["commit"] for s in segments)), "host": first.get("host", ""),
+            "cpus": str(first.get("cpus", "")), "python": first.get("python", ""),
+            "started": first.get("started", ""), "finished": segments[-1].get("ended", "") if segments else "",
+            "wall_s": str(sum(walls)) if walls else "", "median_sps": median_sps(cell.run_dir),
+            "command": " ".join(cell.command()[1:])}
+
+
+def collect_local(cells: list[Cell]) -> list[str]:
+    """Copy each finished local run's eval.csv to its record and note it in the ledger; returns what was added."""
+    sys.path.insert(0, str(REPO))
+    from rl_cli.runs import is_run_dir, read_run
+
+    ledger = read_ledger()
+    added = []
+    for cell in cells:
+        if not is_run_dir(cell.run_dir):
+            continue
+        run = read_run(cell.run_dir)
+        if run.status != "finished" or run.mixed:
+            continue
+        text = (cell.run_dir / "eval.csv").read_text()
+        if cell.record.is_file() and cell.record.read_text() == text and cell.record.name in ledger:
+            continue
+        RECORDS.mkdir(parents=True, exist_ok=True)
+        cell.record.write_text(text)
+        ledger[cell.record.name] = ledger_row(cell, run)
+        added.append(f"{cell.label()}: {run.final_return:.0f} at step {run.last_step}")
+    with open(LEDGER, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=LEDGER_FIELDS, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(sorted(ledger.values(), key=lambda r: r["record"]))
+    return added
+
+
+def recorded_runs(cells: list[Cell]) -> list:
+    """The recorded CSVs as rl-report's run records (config from the queue cell each file belongs to)."""
+    sys.path.insert(0, str(REPO))
+    from rl_cli.runs import RunRecord, read_eval_csv
+
+    runs = []
+    for cell in cells:
+        if cell.record.is_file():
+            steps, returns, problems, mixed = read_eval_csv(cell.record)
+            config = {"algo": {"name": cell.algo}, "env": {"id": cell.env_id}, "seed": cell.seed,
+                      "total_steps": STEPS}
+            runs.append(RunRecord(cell.record, config, list(cell.overrides), steps, returns, problems, mixed))
+    return runs
+
+
+def fmt_cell(values: list[float], low: float, high: float) -> str:
+    mean = sum(values) / len(values)
+    return f"{mean:.0f} [{low:.0f}, {high:.0f}] (n={len(values)})" if len(values) > 1 else f"{mean:.0f} (n=1)"
+
+
+def tables(runs: list, cells: list[Cell]) -> str:
+    """The README's matrix (task x algorithm at 300k beside the published figures) and a per-cell detail table."""
+    sys.path.insert(0, str(REPO))
+    from rl_cli.report import bootstrap_ci
+
+    by_cell: dict[tuple[str, str], list] = {}
     for run in runs:
-        shutil.copy(run.path / "eval.csv", RESULTS / "runs" / f"{run.algo}_{run.env_id}_seed{run.seed}.csv")
-    report([r.path for r in runs], RESULTS)  # finished runs only; the others are listed below the table
-    lines = ["| env | algo | seeds | mean at 100k | mean at 300k | per seed at 300k (wall time) "
-             "| paper TD3 at 100k | at 300k | published SAC at 300k |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for env in sorted({r.env_id for r in runs}):
-        for algo in sorted({r.algo for r in runs if r.env_id == env}):
-            group = sorted((r for r in runs if r.env_id == env and r.algo == algo), key=lambda r: r.seed)
-            cells = []
-            for step in (100_000, 300_000):
-                values = [v for v in (eval_at(r, step) for r in group) if v is not None]
-                cells.append(f"{sum(values) / len(values):.0f}" if values else "-")
-            per_seed = ", ".join(f"{r.final_return:.0f} (seed {r.seed}, {train_hours(r.path):.2f} h)" for r in group)
-            paper = PAPER_TD3.get(env, {}) if algo == "td3" else {}
-            sac = PUBLISHED_SAC_300K.get(env, "-") if algo == "sac" else "-"
-            lines.append(f"| {env} | {algo} | {len(group)} | {cells[0]} | {cells[1]} | {per_seed} | "
-                         f"{paper.get(100_000, '-')} | {paper.get(300_000, '-')} | {sac} |")
-    if waiting:
-        lines += ["", "Not finished yet (left out above): " + "; ".join(
-            f"{r.algo} {r.env_id} seed {r.seed} at step {r.last_step}" for r in waiting)]
-    table = "\n".join(lines) + "\n"
+        by_cell.setdefault((run.env_id, str(run.path.name).split("_")[0]), []).append(run)
+    envs = list(dict.fromkeys(c.env_id for c in cells))
+    names = list(dict.fromkeys(c.name for c in cells))
+    lines = ["| task | " + " | ".join(f"{n} at 300k" for n in names) + " | TD3 paper | published SAC "
+             "| article's typical DDPG / TD3 / SAC |", "|---|" + "---|" * len(names) + "---|---|---|"]
+    for env in envs:
+        row = []
+        for name in names:
+            group = sorted(by_cell.get((env, name), []), key=lambda r: r.seed)
+            finals = [r.final_return for r in group if r.last_step == STEPS]
+            row.append(fmt_cell(finals, *bootstrap_ci(finals, 0.95, 2000)) if finals else "-")
+        typical = " / ".join(f"~{v:,}" for v in ARTICLE_TYPICAL[env]) if env in ARTICLE_TYPICAL else "-"
+        lines.append(f"| {env} | " + " | ".join(row) + f" | {PAPER_TD3_300K.get(env, '-')} | "
+                     f"{PUBLISHED_SAC_300K.get(env, '-')} | {typical} |")
+    lines += ["", "| task | run | seeds | mean at 100k | mean at 300k | per seed at 300k | TD3 paper at 100k |",
+              "|---|---|---|---|---|---|---|"]
+    for env in envs:
+        for name in names:
+            group = sorted(by_cell.get((env, name), []), key=lambda r: r.seed)
+            if not group:
+                continue
+            at = [{s: v for s, v in zip(r.eval_steps, r.eval_returns, strict=True)} for r in group]
+            means = []
+            for step in (100_000, STEPS):
+                values = [a[step] for a in at if step in a]
+                means.append(f"{sum(values) / len(values):.0f}" if values else "-")
+            per_seed = ", ".join(f"{r.final_return:.0f} (seed {r.seed})" for r in group)
+            paper = PAPER_TD3_100K.get(env, "-") if name == "td3" else "-"
+            lines.append(f"| {env} | {name} | {len(group)} | {means[0]} | {means[1]} | {per_seed} | {paper} |")
+    return "\n".join(lines) + "\n"
+
+
+def put_in_readme(path: Path, table: str) -> None:
+    text = path.read_text()
+    if TABLE_START in text and TABLE_END in text:
+        head, rest = text.split(TABLE_START, 1)
+        path.write_text(f"{head}{TABLE_START}\n{table}{TABLE_END}{rest.split(TABLE_END, 1)[1]}")
+
+
+def collect() -> None:
+    cells = read_queue()
+    for line in collect_local(cells):
+        print(f"recorded {line}")
+    runs = recorded_runs(cells)
+    if not runs:
+        sys.exit("error: nothing recorded yet")
+    sys.path.insert(0, str(REPO))
+    from rl_cli.report import write_report
+
+    write_report(runs, RESULTS)
+    table = tables(runs, cells)
     (RESULTS / "table.md").write_text(table)
-    with open(RESULTS / "sessions.log", "a") as log:
-        log.write(f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}  host={platform.node()} cpus={os.cpu_count()} "
-                  f"python={platform.python_version()}  wall_s={wall_s if wall_s is None else round(wall_s)}  "
-                  f"commands: {' ; '.join(' '.join(c[1:]) for c in commands)}\n")
+    for readme in (REPO / "README.md", HERE / "README.md"):
+        put_in_readme(readme, table)
     print(table)
+
+
+def status() -> None:
+    pid = driver_pid()
+    print(f"driver: {'running, pid ' + str(pid) if pid else 'not running'}")
+    ledger = read_ledger()
+    for cell in read_queue():
+        if cell.record.is_file():
+            state = "recorded"
+        elif (step := checkpoint_step(cell.run_dir)) or cell.run_dir.is_dir():
+            state = f"local run, checkpoint at step {step}"
+        else:
+            needed, source = estimated_minutes(cell, ledger)
+            state = f"pending, ~{needed:.0f} min ({source})"
+        print(f"{cell.label():32s} {state}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--algos", default="td3,ddpg")
-    parser.add_argument("--envs", default="hopper,halfcheetah")
-    parser.add_argument("--seeds", default="0,1,2")
-    parser.add_argument("--steps", type=int, default=300_000)
-    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (each takes cores // jobs threads)")
-    parser.add_argument("--checkpoint-every", type=int, default=10_000)
-    parser.add_argument("--sweep-dir", type=Path, default=REPO / "outputs" / "benchmark" / "mujoco")
-    parser.add_argument("--report-only", action="store_true")
+    action = parser.add_mutually_exclusive_group(required=True)
+    action.add_argument("--next", action="store_true", help="start the next queued runs in the background")
+    action.add_argument("--collect", action="store_true", help="record finished runs, rebuild report and tables")
+    action.add_argument("--status", action="store_true")
+    action.add_argument("--pause", action="store_true", help="SIGSTOP the driver and its jobs")
+    action.add_argument("--unpause", action="store_true", help="SIGCONT them")
+    action.add_argument("--drive", type=Path, help=argparse.SUPPRESS)  # the detached driver itself
+    parser.add_argument("--minutes", type=float, default=120, help="with --next: runs must finish within this")
+    parser.add_argument("--jobs", type=int, default=2, help="with --next: runs at a time (one torch thread each)")
     args = parser.parse_args()
-    commands = [sweep_command(args, algo) for algo in args.algos.split(",")]
-    wall = None
-    if not args.report_only:
-        started = time.perf_counter()
-        for command in commands:  # TD3 first: the issue's order
-            print(" ".join(command), flush=True)
-            result = subprocess.run(command, cwd=REPO)
-            if result.returncode != 0:
-                print(f"the sweep exited with {result.returncode}; reporting what has run", file=sys.stderr)
-                break
-        wall = time.perf_counter() - started
-    collect(args, wall, commands)
+    if args.next:
+        start_next(args.minutes, args.jobs)
+    elif args.collect:
+        collect()
+    elif args.status:
+        status()
+    elif args.pause:
+        signal_driver(signal.SIGSTOP)
+    elif args.unpause:
+        signal_driver(signal.SIGCONT)
+    else:
+        drive(args.drive)
 
 
 if __name__ == "__main__":
