@@ -10,6 +10,7 @@ return logged in eval.csv at the checkpoint's step.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -40,17 +41,22 @@ DEVICES = ("cpu", "cuda", "auto")
 SEED_MAX = 2**32 - 1
 
 
-def parse_args(argv: list[str]) -> EvalArgs:
-    """key=value arguments, typed and checked against EvalArgs."""
+def parse_key_values(argv: list[str], schema: type, doc: str) -> Any:
+    """key=value arguments typed by a dataclass (rl-eval's, rl-export's); --help prints ``doc`` and the keys."""
     if any(arg in ("-h", "--help") for arg in argv):
-        print(__doc__.strip())
-        print("\nkeys: " + ", ".join(f"{k}={v}" for k, v in vars(EvalArgs()).items()))
+        print(doc.strip())
+        print("\nkeys: " + ", ".join(f"{k}={v}" for k, v in vars(schema()).items()))
         sys.exit(0)
     bad = [arg for arg in argv if "=" not in arg]
     if bad:
-        raise ConfigError(f"{bad[0]!r}: arguments are key=value (keys: {', '.join(vars(EvalArgs()))})")
-    merged = OmegaConf.merge(OmegaConf.structured(EvalArgs), OmegaConf.from_dotlist(argv))
-    args: EvalArgs = OmegaConf.to_object(merged)  # type: ignore[assignment]
+        raise ConfigError(f"{bad[0]!r}: arguments are key=value (keys: {', '.join(vars(schema()))})")
+    merged = OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.from_dotlist(argv))
+    return OmegaConf.to_object(merged)
+
+
+def parse_args(argv: list[str]) -> EvalArgs:
+    """key=value arguments, typed and checked against EvalArgs."""
+    args: EvalArgs = parse_key_values(argv, EvalArgs, __doc__ or "")
     if args.episodes < 1:
         raise ConfigError(f"episodes={args.episodes} is not allowed: must be >= 1")
     if not 16 <= args.video_size <= 2048:
@@ -88,16 +94,23 @@ def _finite_or_none(value: Any) -> Any:
 
 def checkpoint_path(args: EvalArgs) -> tuple[Path, Path]:
     """(checkpoint file, run directory) from run= and checkpoint=."""
-    if args.checkpoint in ("last", "best"):
-        run = Path(args.run)  # type: ignore[arg-type]
+    return resolve_checkpoint(args.run, args.checkpoint)
+
+
+def resolve_checkpoint(run_arg: str | None, checkpoint: str) -> tuple[Path, Path]:
+    """(checkpoint file, run directory) from a run directory and last | best | a .pt file (alone or under run)."""
+    if checkpoint in ("last", "best"):
+        if run_arg is None:
+            raise ConfigError("run=<run dir> or checkpoint=<file.pt> is required")
+        run = Path(run_arg)
         if not run.is_dir():
-            raise ConfigError(f"run={args.run}: no such run directory")
-        path = run / "checkpoints" / f"{args.checkpoint}.pt"
+            raise ConfigError(f"run={run_arg}: no such run directory")
+        path = run / "checkpoints" / f"{checkpoint}.pt"
     else:
-        path = Path(args.checkpoint)
-        if args.run is not None and not path.is_absolute():
-            path = Path(args.run) / path
-        run = Path(args.run) if args.run is not None else \
+        path = Path(checkpoint)
+        if run_arg is not None and not path.is_absolute():
+            path = Path(run_arg) / path
+        run = Path(run_arg) if run_arg is not None else \
             (path.parent.parent if path.parent.name == "checkpoints" else path.parent)
     if not path.is_file():
         raise CheckpointError(f"checkpoint={path}: no such file (a run dir holds checkpoints/last.pt and best.pt)")
@@ -152,12 +165,34 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
     return {**report, "json": str(out)}
 
 
+def path_hash(path: Path) -> str:
+    """8 hex digits of the resolved path: two runs with the same directory name (every sweep's 0_seed=0) differ."""
+    return hashlib.sha256(str(Path(path).resolve()).encode()).hexdigest()[:8]
+
+
 def result_stem(path: Path, run: Path, step: int, args: EvalArgs, seed: int) -> str:
     """A name that says what was scored: the checkpoint (with its run's name when it is another run's), its step,
-    the episode count and the first seed. Scoring something else never overwrites an earlier result."""
+    the episode count and the first seed. Scoring something else never overwrites an earlier result; another run
+    is named by its directory and a hash of its path, as two runs may share a directory name."""
     owner = path.parent.parent if path.parent.name == "checkpoints" else path.parent
-    prefix = "" if owner.resolve() == Path(run).resolve() else f"{owner.name}_"
+    prefix = "" if owner.resolve() == Path(run).resolve() else f"{owner.name}-{path_hash(owner)}_"
     return f"{prefix}{path.stem}_step{step}_{args.episodes}ep_seed{seed}"
+
+
+def exit_on_error(exc: Exception) -> None:
+    """One line and a non-zero exit for a command's failure (2: bad input); HYDRA_FULL_ERROR=1 re-raises it."""
+    if os.environ.get("HYDRA_FULL_ERROR") == "1":
+        raise exc
+    if isinstance(exc, CheckpointError) or is_config_error(exc):
+        print(f"error: {format_config_error(exc)}", file=sys.stderr)
+        sys.exit(2)
+    if isinstance(exc, OSError):
+        print(f"error: cannot write or read {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        sys.exit(1)
+    first = (str(exc).strip().splitlines() or [""])[0]
+    print(f"error: unexpected {type(exc).__name__}: {first} (HYDRA_FULL_ERROR=1 shows the traceback)",
+          file=sys.stderr)
+    sys.exit(1)
 
 
 def cli(argv: list[str] | None = None) -> None:
@@ -168,18 +203,7 @@ def cli(argv: list[str] | None = None) -> None:
         print("stopped by Ctrl-C; nothing was written", file=sys.stderr)
         sys.exit(130)
     except Exception as exc:
-        if os.environ.get("HYDRA_FULL_ERROR") == "1":
-            raise
-        if isinstance(exc, CheckpointError) or is_config_error(exc):
-            print(f"error: {format_config_error(exc)}", file=sys.stderr)
-            sys.exit(2)
-        if isinstance(exc, OSError):
-            print(f"error: cannot write or read {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
-            sys.exit(1)
-        first = (str(exc).strip().splitlines() or [""])[0]
-        print(f"error: unexpected {type(exc).__name__}: {first} (HYDRA_FULL_ERROR=1 shows the traceback)",
-              file=sys.stderr)
-        sys.exit(1)
+        exit_on_error(exc)
     print(f"{report['env']} {report['algo']} step {report['step']}: return {report['return_mean']:.2f} "
           f"+- {report['return_std']:.2f} over {report['episodes']} episodes (seeds {report['seed']}..)")
     if report["video"]:
