@@ -8,6 +8,12 @@ So obs and next_obs are not stored twice; one row per episode end is the only ov
 A row is sampleable once its successor is known. Overwriting in ring order is safe: a row's successor is always
 written after it, so the predecessor is overwritten first. Sampling is uniform over sampleable rows (rejection of
 the few that are not), drawn from the buffer's own torch Generator.
+
+n-step returns (``n_step > 1``) are made at sample time, nothing extra is stored: from a sampled row the walk follows
+``next_row`` while the row reached is itself sampleable, i.e. a transition of the same env and episode whose successor
+is known. It stops after n transitions, at an episode end (the next row is an observation-only row) or at the write
+head (the env's newest row, whose successor is not written yet, so it is bootstrapped from like a truncation). Every
+row it reads was written after the sampled one, so none is unwritten or overwritten, wrap-around included.
 """
 
 from __future__ import annotations
@@ -18,21 +24,32 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rl_cli.rng import load_generator, save_generator
+
 
 class Batch(NamedTuple):
+    """(s, a, r, s', terminated); with n-step returns r is sum_{k<m} gamma^k r_{t+k}, s' is s_{t+m} and
+    ``discount`` is gamma^m (None for one-step batches: the agent then uses its own gamma)."""
+
     obs: Tensor
     act: Tensor
     rew: Tensor
     next_obs: Tensor
     terminated: Tensor
+    discount: Tensor | None = None
 
 
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, num_envs: int = 1,
-                 device: str | torch.device = "cpu", seed: int = 0):
+                 device: str | torch.device = "cpu", seed: int = 0, n_step: int = 1, gamma: float = 0.99):
         if capacity < 4 * num_envs:
             raise ValueError(f"replay buffer capacity {capacity} must be >= 4 * num_envs ({4 * num_envs})")
+        if n_step < 1:
+            raise ValueError(f"n_step must be >= 1, got {n_step}")
         self.capacity, self.num_envs, self.device = capacity, num_envs, torch.device(device)
+        self.n_step = n_step
+        # gamma^0 .. gamma^n, computed in float64 and stored once as float32
+        self.gamma_powers = (gamma ** torch.arange(n_step + 1, dtype=torch.float64)).float().to(self.device)
         self.obs = torch.zeros(capacity, obs_dim, dtype=torch.float32, device=self.device)
         self.act = torch.zeros(capacity, act_dim, dtype=torch.float32, device=self.device)
         self.rew = torch.zeros(capacity, dtype=torch.float32, device=self.device)
@@ -109,9 +126,34 @@ class ReplayBuffer:
             cand = cand[self.sampleable[cand]]
             chosen.append(cand)
             missing -= cand.numel()
-        idx = chosen[0] if len(chosen) == 1 else torch.cat(chosen)
-        return Batch(self.obs[idx], self.act[idx], self.rew[idx], self.obs[self.next_row[idx]],
-                     self.terminated[idx].float())
+        return self.batch(chosen[0] if len(chosen) == 1 else torch.cat(chosen))
+
+    def batch(self, idx: Tensor) -> Batch:
+        """The transitions starting at sampleable rows ``idx``: one-step, or n-step windows when n_step > 1."""
+        if self.n_step == 1:
+            return Batch(self.obs[idx], self.act[idx], self.rew[idx], self.obs[self.next_row[idx]],
+                         self.terminated[idx].float())
+        last, rew, steps = self.n_step_window(idx)
+        return Batch(self.obs[idx], self.act[idx], rew, self.obs[self.next_row[last]],
+                     self.terminated[last].float(), self.gamma_powers[steps])
+
+    def n_step_window(self, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """For each start row: the window's last transition row, sum_{k<m} gamma^k r_{t+k} and m (1 <= m <= n).
+
+        The window grows while the next row is sampleable (same env and episode, successor known); its last row's
+        ``terminated`` and ``next_row`` give the bootstrap mask and s_{t+m}.
+        """
+        last = idx
+        rew = self.rew[idx]
+        steps = torch.ones_like(idx)
+        going = torch.ones_like(idx, dtype=torch.bool)
+        for k in range(1, self.n_step):
+            nxt = self.next_row[last]  # valid: ``last`` is always a sampleable row
+            going &= self.sampleable[nxt]
+            last = torch.where(going, nxt, last)
+            rew = rew + torch.where(going, self.rew[last], 0.0) * self.gamma_powers[k]
+            steps += going
+        return last, rew, steps
 
     _STORED = ("obs", "act", "rew", "terminated", "next_row", "sampleable")
 
@@ -123,7 +165,7 @@ class ReplayBuffer:
         """
         state: dict[str, Any] = {name: getattr(self, name)[: self.size].clone() for name in self._STORED}
         return {**state, "capacity": self.capacity, "pending": torch.as_tensor(self.pending), "pos": self.pos,
-                "size": self.size, "transitions": self.transitions, "generator": self.generator.get_state()}
+                "size": self.size, "transitions": self.transitions, "generator": save_generator(self.generator)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if int(state["capacity"]) != self.capacity or state["obs"].shape[1:] != self.obs.shape[1:]:
@@ -134,4 +176,4 @@ class ReplayBuffer:
             getattr(self, name)[:size].copy_(state[name])
         self.pending = state["pending"].numpy().astype(np.int64)
         self.pos, self.size, self.transitions = int(state["pos"]), int(state["size"]), int(state["transitions"])
-        self.generator.set_state(state["generator"])
+        load_generator(self.generator, state["generator"])

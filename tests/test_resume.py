@@ -26,6 +26,7 @@ CASES = {
     "td3-hopper-mujoco": ["env=hopper", "algo=td3", "noise=gaussian"],
     "sac-pendulum": ["env=pendulum", "algo=sac"],
     "td3-bf16": ["env=pendulum", "algo=td3", "precision=bf16"],
+    "td3-nstep3": ["env=pendulum", "algo=td3", "noise=gaussian", "algo.n_step=3"],
 }
 
 

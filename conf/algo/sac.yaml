@@ -26,3 +26,4 @@ algo:
   obs_norm_clip: 10.0
   reward_scale: 1.0
   grad_clip_norm: null
+  n_step: 1               # n-step returns: up to n rewards summed, bootstrap with gamma^m (1: one-step)

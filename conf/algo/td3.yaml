@@ -19,3 +19,4 @@ obs_norm: false          # running mean/var observation normalisation
 obs_norm_clip: 10.0
 reward_scale: 1.0
 grad_clip_norm: null     # max gradient norm; null = no clipping
+n_step: 1                # n-step returns: up to n rewards summed, bootstrap with gamma^m (1: one-step)

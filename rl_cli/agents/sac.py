@@ -7,6 +7,8 @@ Per gradient step on a batch (s, a, r, s', terminated), with a' ~ pi(.|s') and a
     alpha loss  = -mean(log_alpha * (log pi(a~|s) + target_entropy))  (log pi detached; skipped for a fixed alpha)
 then the soft update theta' <- tau * theta + (1 - tau) * theta' of the critics, every update. The policy is a
 tanh-squashed Gaussian (networks.GaussianActor); it explores by sampling itself and evaluates with tanh(mean).
+With n-step returns (algo.n_step) r = sum_{k<m} gamma^k r_{t+k}, s' = s_{t+m} and gamma^m replaces gamma; the
+entropy term enters at s' only.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from rl_cli.networks import CriticEnsemble, GaussianActor
 from rl_cli.normalizer import ObsNormalizer
 from rl_cli.optim import FlatAdam, flatten_parameters, soft_update
 from rl_cli.precision import matmul_precision
+from rl_cli.rng import load_generator, save_generator
 
 
 class Temperature(nn.Module):
@@ -87,11 +90,16 @@ class SACAgent(Agent):
         return action.cpu().numpy().astype(np.float32)
 
     @torch.no_grad()
-    def td_target(self, rew: Tensor, next_obs: Tensor, terminated: Tensor) -> Tensor:
-        """y = reward_scale * r + gamma * (1 - terminated) * (min_i Q_targ_i(s', a') - alpha log pi(a'|s'))."""
+    def td_target(self, rew: Tensor, next_obs: Tensor, terminated: Tensor, discount: Tensor | None = None) -> Tensor:
+        """y = reward_scale * r + gamma * (1 - terminated) * (min_i Q_targ_i(s', a') - alpha log pi(a'|s')).
+
+        n-step batches bring their own per-row ``discount`` gamma^m in place of gamma; the entropy term enters at
+        the bootstrap state s_{t+m} only, as in SB3's NStepReplayBuffer and Tianshou.
+        """
         next_action, next_log_prob = self.actor.sample(next_obs, self.generator)
         q_next = self.critic_target(next_obs, next_action).amin(dim=0) - self.alpha * next_log_prob
-        return self.reward_scale * rew.unsqueeze(-1) + self.gamma * (1.0 - terminated.unsqueeze(-1)) * q_next
+        gamma = self.gamma if discount is None else discount.unsqueeze(-1)
+        return self.reward_scale * rew.unsqueeze(-1) + gamma * (1.0 - terminated.unsqueeze(-1)) * q_next
 
     def critic_loss(self, obs: Tensor, act: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
         """sum_i mean((Q_i(s, a) - y)^2), and the mean Q for the logs."""
@@ -116,7 +124,7 @@ class SACAgent(Agent):
         obs = self.obs_normalizer(batch.obs)
         next_obs = self.obs_normalizer(batch.next_obs)
         with self.matmuls():  # forwards only: backward and optimiser steps run outside autocast
-            y = self.td_target(batch.rew, next_obs, batch.terminated)
+            y = self.td_target(batch.rew, next_obs, batch.terminated, batch.discount)
             critic_loss, q_mean = self.critic_loss(obs, batch.act, y)
         self.critic_opt.step(critic_loss)
         with self.matmuls():
@@ -145,7 +153,7 @@ class SACAgent(Agent):
             "critic_opt": self.critic_opt.state_dict(),
             "alpha_opt": self.alpha_opt.state_dict(),
             "obs_normalizer": self.obs_normalizer.state_dict(),
-            "generator": self.generator.get_state(),
+            "generator": save_generator(self.generator),
             "updates": self.updates,
         }
 
@@ -155,5 +163,5 @@ class SACAgent(Agent):
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.alpha_opt.load_state_dict(state["alpha_opt"])
-        self.generator.set_state(state["generator"])
+        load_generator(self.generator, state["generator"])
         self.updates = int(state["updates"])

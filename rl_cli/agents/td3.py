@@ -3,6 +3,7 @@
 Per gradient step on a batch (s, a, r, s', terminated):
     a~' = clip(mu_targ(s') + clip(N(0, target_noise), -c, c), -1, 1)     (skipped when target_noise == 0)
     y   = reward_scale * r + gamma * (1 - terminated) * min_i Q_targ_i(s', a~')
+(with n-step returns, algo.n_step: r = sum_{k<m} gamma^k r_{t+k}, s' = s_{t+m} and gamma^m in place of gamma)
     critic loss = sum_i mean((Q_i(s, a) - y)^2)
 and every policy_delay-th critic update: actor loss = -mean(Q_1(s, mu(s))), then the soft update of all targets
 theta' <- tau * theta + (1 - tau) * theta'. ``update`` returns detached metric tensors and never syncs the device.
@@ -26,6 +27,7 @@ from rl_cli.noise import ExplorationNoise, NoNoise
 from rl_cli.normalizer import ObsNormalizer
 from rl_cli.optim import FlatAdam, flatten_parameters, soft_update
 from rl_cli.precision import matmul_precision
+from rl_cli.rng import load_generator, save_generator
 
 
 class TD3Agent(Agent):
@@ -92,10 +94,15 @@ class TD3Agent(Agent):
         return action
 
     @torch.no_grad()
-    def td_target(self, rew: Tensor, next_obs: Tensor, terminated: Tensor) -> Tensor:
-        """y = reward_scale * r + gamma * (1 - terminated) * min_i Q_targ_i(s', a~'), shape [B, 1]."""
+    def td_target(self, rew: Tensor, next_obs: Tensor, terminated: Tensor, discount: Tensor | None = None) -> Tensor:
+        """y = reward_scale * r + gamma * (1 - terminated) * min_i Q_targ_i(s', a~'), shape [B, 1].
+
+        n-step batches bring their own per-row ``discount`` gamma^m in place of gamma (r is then the window's
+        discounted reward sum and s' the observation m steps on).
+        """
         q_next = self.critic_target(next_obs, self.target_action(next_obs)).amin(dim=0)
-        return self.reward_scale * rew.unsqueeze(-1) + self.gamma * (1.0 - terminated.unsqueeze(-1)) * q_next
+        gamma = self.gamma if discount is None else discount.unsqueeze(-1)
+        return self.reward_scale * rew.unsqueeze(-1) + gamma * (1.0 - terminated.unsqueeze(-1)) * q_next
 
     def critic_loss(self, obs: Tensor, act: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
         """sum_i mean((Q_i(s, a) - y)^2), and the mean Q for the logs."""
@@ -111,7 +118,7 @@ class TD3Agent(Agent):
         obs = self.obs_normalizer(batch.obs)
         next_obs = self.obs_normalizer(batch.next_obs)
         with self.matmuls():  # forwards only: backward and optimiser steps run outside autocast
-            y = self.td_target(batch.rew, next_obs, batch.terminated)
+            y = self.td_target(batch.rew, next_obs, batch.terminated, batch.discount)
             critic_loss, q_mean = self.critic_loss(obs, batch.act, y)
         self.critic_opt.step(critic_loss)
         self.updates += 1
@@ -134,7 +141,7 @@ class TD3Agent(Agent):
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
             "obs_normalizer": self.obs_normalizer.state_dict(),
-            "generator": self.generator.get_state(),
+            "generator": save_generator(self.generator),
             "updates": self.updates,
         }
 
@@ -143,7 +150,7 @@ class TD3Agent(Agent):
             getattr(self, name).load_state_dict(state[name])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
-        self.generator.set_state(state["generator"])
+        load_generator(self.generator, state["generator"])
         self.updates = int(state["updates"])
 
     def exploration_state_dict(self) -> dict[str, Any]:
