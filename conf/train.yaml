@@ -6,6 +6,7 @@ defaults:
   - algo: td3
   - network: mlp
   - env: hopper
+  - logger: tensorboard  # trackers beside TensorBoard: logger=wandb | mlflow | many | [wandb,mlflow]
   - _self_
   - experiment: null
   - hparams_search: null
@@ -45,7 +46,7 @@ hydra:
     dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${algo.name}_${env.name}_seed${seed}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${job_dirname:${hydra.job.num},${hydra.job.override_dirname}}  # full overrides: index.csv
+    subdir: ${job_dirname:${hydra.job.num}}  # number + swept keys (not resume, threads, log.*, ...); all: index.csv
   job:
     config:
       override_dirname:

@@ -27,7 +27,9 @@ from rl_cli.networks import Actor, CriticEnsemble, GaussianActor
 from rl_cli.noise import ExplorationNoise
 from rl_cli.normalizer import ObsNormalizer
 from rl_cli.precision import has_native_bf16
+from rl_cli.rng import device_change_note
 from rl_cli.schema import SAC_AGENT, TD3_AGENT, with_agent_target
+from rl_cli.trackers import TrackerSet, make_trackers
 
 ALLOWED_TARGET_PREFIX = "rl_cli."
 
@@ -217,6 +219,8 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     if cfg.precision == "bf16" and not has_native_bf16(device):
         print(f"warning: precision=bf16: this {device.type.upper()} has no native bf16 matrix units (AMX, "
               "AVX512-BF16): they are emulated and slower than fp32", file=sys.stderr)
+    config = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
+    trackers = TrackerSet(make_trackers(config.get("logger"), config))  # a missing package fails here, first
     seed_everything(cfg.seed)
     env_cfg = cfg.env
     kwargs = OmegaConf.to_container(env_cfg.kwargs, resolve=True)
@@ -229,13 +233,16 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     agent = build_agent(cfg, obs_dim, act_dim, device, noise)
     if resume is not None:
         load_agent_state(agent, resume.state["agent"], resume.path)
+        if (note := device_change_note(resume.state["agent"]["generator"], device)) is not None:
+            print(note, file=sys.stderr)
     check_buffer_fits(cfg.algo.buffer_size, obs_dim, act_dim)
-    buffer = ReplayBuffer(cfg.algo.buffer_size, obs_dim, act_dim, env_cfg.num_envs, device, seed=cfg.seed + 2)
+    buffer = ReplayBuffer(cfg.algo.buffer_size, obs_dim, act_dim, env_cfg.num_envs, device, seed=cfg.seed + 2,
+                          n_step=cfg.algo.get("n_step", 1), gamma=cfg.algo.gamma)
     components = Components(
         envs=envs, eval_env=eval_env, agent=agent, buffer=buffer,
         warmup_rng=np.random.default_rng(cfg.seed + 4),
         logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress, None if resume is None else resume.step,
-                         metrics=type(agent).METRICS),
+                         metrics=type(agent).METRICS, trackers=trackers),
         checkpointer=build_checkpointer(cfg, run_dir),
         video_env=make_render_env(env_cfg.id, kwargs, env_cfg.max_episode_steps, cfg.eval.video_size)
         if cfg.eval.record_video else None,

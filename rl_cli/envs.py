@@ -11,7 +11,7 @@ import os
 import sys
 from collections.abc import Mapping
 from functools import partial
-from typing import Any
+from typing import Any, TextIO
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +25,29 @@ if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
 # PyOpenGL announces at INFO level on every import that its optional C accelerator is absent: noise, not news.
 logging.getLogger("OpenGL.acceleratesupport").setLevel(logging.WARNING)
 
+# MuJoCo warnings that come from a model's XML (gymnasium's own assets) and that no user can act on
+MUJOCO_QUIET = ("compiler attribute 'settotalmass' is deprecated",)
+
+
+def mujoco_warning(message: str, stream: TextIO | None = None) -> None:
+    """MuJoCo's warning handler: drop the asset deprecations above, print the rest as one line on stderr.
+
+    MuJoCo's C library prints its warnings itself (and appends them to MUJOCO_LOG.TXT in the working directory);
+    with a handler installed it calls this instead, so real warnings still show and nothing is left on disk.
+    """
+    if not message.startswith(MUJOCO_QUIET):
+        print(f"warning: MuJoCo: {message}", file=stream or sys.stderr, flush=True)
+
+
+def quiet_mujoco_warnings() -> None:
+    """Install ``mujoco_warning`` as MuJoCo's warning handler, unless someone else installed one (idempotent)."""
+    try:
+        import mujoco
+    except ImportError:  # no MuJoCo: nothing prints
+        return
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(mujoco_warning)
+
 
 def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None, max_episode_steps: int | None = None,
              render_mode: str | None = None) -> gym.Env:
@@ -34,6 +57,7 @@ def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None, max_episode_s
         extra["max_episode_steps"] = max_episode_steps
     if render_mode is not None:
         extra["render_mode"] = render_mode
+    quiet_mujoco_warnings()
     try:
         env = gym.make(env_id, **extra)
     except ModuleNotFoundError as exc:

@@ -19,8 +19,9 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as hparams_summaries
 from tqdm import tqdm
 
-from rl_cli.rundir import cut_csv
+from rl_cli.rundir import repair_csv
 from rl_cli.schema import flatten
+from rl_cli.trackers import TrackerSet
 from rl_cli.video import gif_bytes
 
 # train.csv: these columns, then the agent's own metrics (Agent.METRICS, in its order), then the timings
@@ -58,17 +59,19 @@ def hparams_from_config(config: Mapping[str, Any]) -> dict[str, bool | int | flo
 class CsvLog:
     """Append-only CSV with a fixed header; flushed after every row so a crash loses nothing written.
 
-    A fresh run (``resume_step`` None) starts the file anew; a resumed one keeps the complete rows up to its
-    checkpoint's step (a torn last row from a kill is cut, never appended to) and continues after them.
+    A fresh run (``resume_step`` None) starts the file anew; a resumed one keeps every valid row up to its
+    checkpoint's step (a damaged row is set aside beside the file, never appended to) and continues after them.
     """
 
     def __init__(self, path: Path, fields: tuple[str, ...], resume_step: int | None = None):
         self.fields = fields
+        self.last_step: int | None = None  # of the rows kept from before the resume
         if resume_step is not None:
-            cut_csv(path, resume_step)
+            self.last_step = repair_csv(path, resume_step).last_step
         new = resume_step is None or not path.exists() or path.stat().st_size == 0
         self.file: TextIO = open(path, "w" if new else "a", newline="")  # noqa: SIM115 (open for the whole run)
         self.writer = csv.writer(self.file, lineterminator="\n")
+        self.continued = not new
         if new:
             self.writer.writerow(fields)
             self.file.flush()
@@ -127,7 +130,7 @@ class RunLogger:
     """
 
     def __init__(self, run_dir: Path, total_steps: int, progress: bool = True, resume_step: int | None = None,
-                 metrics: Mapping[str, str] | None = None):
+                 metrics: Mapping[str, str] | None = None, trackers: TrackerSet | None = None):
         self.run_dir = Path(run_dir)
         self.total_steps, self.show_progress, self.resume_step = total_steps, progress, resume_step
         metrics = dict(metrics or {})
@@ -135,6 +138,8 @@ class RunLogger:
         self.tags = {**TB_TAGS, **metrics}
         self.last_eval: float | None = None
         self.last_sps: float | None = None
+        self.trackers = trackers or TrackerSet([])  # W&B, MLflow: what TensorBoard gets, they get too
+        self.finished = False
         self.opened = False
 
     def open(self) -> RunLogger:
@@ -145,13 +150,17 @@ class RunLogger:
         self.tb = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=purge)
         self.progress = Progress(self.total_steps, self.show_progress)
         self.opened = True
+        self.trackers.start(self.run_dir, resuming=self.resume_step is not None)
         return self
 
     def _scalars(self, step: int, row: Mapping[str, Any]) -> None:
+        scalars = {}
         for key, value in row.items():
             tag = self.tags.get(key)
             if tag is not None and value is not None and math.isfinite(value):
                 self.tb.add_scalar(tag, value, step)
+                scalars[tag] = float(value)
+        self.trackers.log_scalars(scalars, step)
 
     def log_train(self, row: Mapping[str, Any]) -> None:
         unknown = set(row) - set(self.train_fields)
@@ -167,12 +176,27 @@ class RunLogger:
         self.last_eval = row["return_mean"]
         self.tb.flush()
 
+    def restore_eval(self, row: Mapping[str, Any]) -> None:
+        """An eval row lost at the resumed checkpoint's own step, recomputed: into eval.csv only (TensorBoard
+        kept its point)."""
+        self.eval_csv.write(row)
+        self.last_eval = row["return_mean"]
+
+    @property
+    def eval_rows_end(self) -> int | None:
+        """The step of the last eval.csv row kept from before the resume (-1: none kept); None: no file continued."""
+        if not self.eval_csv.continued:
+            return None
+        return -1 if self.eval_csv.last_step is None else self.eval_csv.last_step
+
     def log_video(self, tag: str, frames: list, step: int, fps: int) -> None:
         """An episode as an animated GIF in TensorBoard's Images tab."""
         height, width = frames[0].shape[:2]
-        image = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=gif_bytes(frames, fps))
+        gif = gif_bytes(frames, fps)
+        image = Summary.Image(height=height, width=width, colorspace=3, encoded_image_string=gif)
         self.tb._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
         self.tb.flush()
+        self.trackers.log_video(tag, gif, step)
 
     def log_hparams(self, hparams: Mapping[str, Any], metrics: Mapping[str, float], step: int) -> None:
         """The run's hyper-parameters with its final metrics, for TensorBoard's HParams tab across a sweep."""
@@ -182,6 +206,8 @@ class RunLogger:
         for tag, value in metrics.items():
             self.tb.add_scalar(tag, value, step)
         self.tb.flush()
+        self.trackers.log_summary(metrics, step)
+        self.finished = True  # the loop logs these once, at the very end of a complete run
 
     def log_progress(self, step: int) -> None:
         self.progress.update(step, self.last_sps, self.last_eval)
@@ -195,7 +221,10 @@ class RunLogger:
         if not self.opened:
             return
         self.opened = False
-        self.progress.close()
-        self.tb.close()
-        self.train_csv.close()
-        self.eval_csv.close()
+        try:
+            self.progress.close()
+            self.tb.close()
+            self.train_csv.close()
+            self.eval_csv.close()
+        finally:  # a tracker run left open would take the next sweep job's logs
+            self.trackers.close(self.finished)

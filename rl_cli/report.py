@@ -7,6 +7,10 @@ Runs are grouped by environment and variant: the algorithm plus any override tha
 (seeds aside). Curves show the mean over seeds and a bootstrap confidence band of the mean; the table gives each
 group's final returns (each run's last evaluation) with mean, std, IQM (mean of the middle 50%) and the bootstrap
 confidence interval of the mean. IQM is rliable's: scipy.stats.trim_mean(x, 0.25).
+
+Across tasks (rl_cli/aggregate.py): with ``--normalize`` (per-task references), each variant's IQM over all its runs
+and tasks with a stratified bootstrap interval, and the probability of improvement between variants, in
+aggregate.csv and aggregate.png.
 """
 
 from __future__ import annotations
@@ -23,14 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
+from rl_cli import aggregate
 from rl_cli.errors import ConfigError, RunDirError
 from rl_cli.rundir import check_can_write
 from rl_cli.runs import RunRecord, find_runs
 
 # Overrides that never tell variants apart: the seed is what we aggregate over, the env has its own panel.
 # (``algo`` itself is in the label already; ``algo.tau=...`` and the like do make variants.)
-NOT_A_VARIANT = {"seed", "env", "resume", "algo", "threads", "device", "total_steps"}
-NOT_A_VARIANT_PREFIXES = ("env.", "hydra", "log.", "checkpoint.", "eval.")
+NOT_A_VARIANT = {"seed", "env", "resume", "algo", "threads", "device", "total_steps", "logger"}
+NOT_A_VARIANT_PREFIXES = ("env.", "hydra", "log.", "checkpoint.", "eval.", "logger.")
+AGGREGATE_FIELDS = ("statistic", "x", "y", "tasks", "runs", "estimate", "ci_low", "ci_high", "score")
 TABLE_FIELDS = ("env", "variant", "seeds", "steps_min", "steps_max", "mean", "std", "iqm", "ci_low", "ci_high",
                 "finals")
 
@@ -162,8 +168,46 @@ def plot_curves(groups: list[Group], path: Path, confidence: float, resamples: i
     plt.close(fig)
 
 
+def variant_scores(groups: list[Group], normalize: dict[str, tuple[float, float]] | None) -> dict[str, dict]:
+    """variant -> task -> final scores of its runs: normalised by the references, or raw returns when there are
+    none (then only a single task can be aggregated: see aggregate_note)."""
+    variants: dict[str, dict[str, np.ndarray]] = defaultdict(dict)
+    for group in groups:
+        finals = group.finals
+        variants[group.variant][group.env] = finals if normalize is None else \
+            aggregate.normalise(finals, normalize[group.env])
+    return dict(sorted(variants.items()))
+
+
+def check_references(groups: list[Group], normalize: dict[str, tuple[float, float]] | None) -> None:
+    """Every task of the report needs a reference once --normalize is given: say which one lacks it."""
+    if normalize is None:
+        return
+    missing = sorted({g.env for g in groups} - set(normalize))
+    if missing:
+        raise ConfigError(f"--normalize has no reference for {', '.join(missing)}: add TASK=low:high for each task "
+                          f"(given: {', '.join(sorted(normalize))})")
+
+
+def aggregate_table(groups: list[Group], normalize: dict[str, tuple[float, float]] | None, confidence: float,
+                    resamples: int) -> tuple[list[dict[str, object]], str]:
+    """aggregate.csv's rows and the line report.md says about them (why there are none, when there are none)."""
+    tasks = sorted({g.env for g in groups})
+    if normalize is None and len(tasks) > 1:
+        return [], ("Across tasks: pass --normalize TASK=low:high,... (e.g. random and expert scores) for rliable's "
+                    "IQM and probability of improvement over all tasks.")
+    score = "return" if normalize is None else "normalised score"
+    rows = aggregate.aggregate_rows(variant_scores(groups, normalize), confidence, resamples, score)
+    where = "" if normalize is None else " normalised per task by " + ", ".join(
+        f"{t} [{normalize[t][0]:g}, {normalize[t][1]:g}]" for t in tasks)
+    return rows, (f"Aggregate over {len(tasks)} task(s) (rliable, Agarwal et al. 2021): final scores{where}; IQM over "
+                  f"all runs and tasks of a variant with a {confidence:.0%} stratified bootstrap interval (runs "
+                  "resampled within each task); P(x>y) averaged over the tasks both ran, ties counted 1/2.")
+
+
 def write_markdown(rows: list[dict[str, object]], notes: list[str], runs: list[RunRecord], path: Path,
-                   confidence: float) -> None:
+                   confidence: float, aggregate_rows: list[dict[str, object]] | None = None,
+                   aggregate_line: str = "") -> None:
     lines = ["# rl-report", "", f"{len(runs)} runs. Final return = each run's last evaluation; "
              f"CI = {confidence:.0%} percentile bootstrap of the mean over seeds.", "",
              "| env | variant | seeds | steps | mean | std | IQM | CI | finals |",
@@ -172,6 +216,13 @@ def write_markdown(rows: list[dict[str, object]], notes: list[str], runs: list[R
         steps = f"{r['steps_min']}" if r["steps_min"] == r["steps_max"] else f"{r['steps_min']}..{r['steps_max']}"
         lines.append(f"| {r['env']} | {r['variant']} | {r['seeds']} | {steps} | {r['mean']:.1f} | {r['std']:.1f} | "
                      f"{r['iqm']:.1f} | [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r['finals']} |")
+    if aggregate_line:
+        lines += ["", "## Across tasks", "", aggregate_line]
+    if aggregate_rows:
+        lines += ["", "| statistic | x | y | tasks | runs | estimate | CI |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['statistic']} | {r['x']} | {r['y']} | {r['tasks']} | {r['runs']} | {r['estimate']:.3f} | "
+                  f"[{r['ci_low']:.3f}, {r['ci_high']:.3f}] |" for r in aggregate_rows]
+        lines += ["", "![aggregate](aggregate.png)"]
     if notes:
         lines += ["", "## Warnings", "", *(f"- {n}" for n in notes)]
     lines += ["", "![learning curves](curves.png)", "", "## Runs", "",
@@ -189,7 +240,8 @@ def check_out_dir(out: Path) -> None:
         raise ConfigError(str(exc)) from exc
 
 
-def report(paths: list[Path], out: Path | None, confidence: float = 0.95, resamples: int = 2000) -> Path:
+def report(paths: list[Path], out: Path | None, confidence: float = 0.95, resamples: int = 2000,
+           normalize: dict[str, tuple[float, float]] | None = None) -> Path:
     """Write curves.png, report.md and report.csv for the runs under paths; returns the output directory."""
     if out is None:
         if len(paths) != 1:
@@ -199,10 +251,11 @@ def report(paths: list[Path], out: Path | None, confidence: float = 0.95, resamp
     all_runs = find_runs(paths)
     if not any(r.eval_steps and not r.mixed for r in all_runs):
         raise ConfigError(f"{', '.join(map(str, paths))}: no run has an evaluation row yet")
-    return write_report(all_runs, out, confidence, resamples)
+    return write_report(all_runs, out, confidence, resamples, normalize=normalize)
 
 
-def write_report(all_runs: list[RunRecord], out: Path, confidence: float = 0.95, resamples: int = 2000) -> Path:
+def write_report(all_runs: list[RunRecord], out: Path, confidence: float = 0.95, resamples: int = 2000, *,
+                 normalize: dict[str, tuple[float, float]] | None = None) -> Path:
     """The report of runs already read (rl-report's, or records kept elsewhere such as the MuJoCo benchmark's)."""
     notes = [problem for r in all_runs for problem in r.problems]
     notes += [f"rows of two runs in one eval.csv, left out: {r.path}" for r in all_runs if r.mixed]
@@ -211,17 +264,29 @@ def write_report(all_runs: list[RunRecord], out: Path, confidence: float = 0.95,
     if not runs:
         raise ConfigError("no run has an evaluation row yet")
     groups = group_runs(runs)
+    check_references(groups, normalize)
     notes += check_runs(runs, groups)
     rows = table_rows(groups, confidence, resamples)
+    across, across_line = aggregate_table(groups, normalize, confidence, resamples)
     out.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         plot_curves(groups, out / "curves.png", confidence, resamples)
+        if across:
+            aggregate.plot_aggregate(across, out / "aggregate.png", confidence)
+    if not across:  # an earlier report's aggregate would no longer match these runs
+        for stale in ("aggregate.csv", "aggregate.png"):
+            (out / stale).unlink(missing_ok=True)
+    else:
+        with open(out / "aggregate.csv", "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=AGGREGATE_FIELDS, lineterminator="\n")
+            writer.writeheader()
+            writer.writerows(across)
     with open(out / "report.csv", "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=TABLE_FIELDS, lineterminator="\n")
         writer.writeheader()
         writer.writerows(rows)
-    write_markdown(rows, notes, runs, out / "report.md", confidence)
+    write_markdown(rows, notes, runs, out / "report.md", confidence, across, across_line)
     for note in notes:
         print(f"warning: {note}", file=sys.stderr)
     return out
@@ -234,13 +299,17 @@ def cli(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=None, help="output directory (default: the one path given)")
     parser.add_argument("--confidence", type=float, default=0.95, help="confidence level of the bootstrap CI")
     parser.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples")
+    parser.add_argument("--normalize", default=None, metavar="REFS",
+                        help="per-task references for the aggregate across tasks: TASK=low:high[,TASK=score] "
+                             "(e.g. random:expert scores, or a published score) or a YAML file TASK: [low, high]")
     args = parser.parse_args(argv)
     if not 0 < args.confidence < 1:
         parser.exit(2, f"error: --confidence={args.confidence} is not allowed: must be in (0, 1)\n")
     if args.resamples < 100:
         parser.exit(2, f"error: --resamples={args.resamples} is not allowed: must be >= 100\n")
     try:
-        out = report(args.paths, args.out, args.confidence, args.resamples)
+        normalize = None if args.normalize is None else aggregate.parse_normalize(args.normalize)
+        out = report(args.paths, args.out, args.confidence, args.resamples, normalize)
     except ConfigError as exc:
         parser.exit(2, f"error: {exc}\n")
     except KeyboardInterrupt:
@@ -252,7 +321,8 @@ def cli(argv: list[str] | None = None) -> None:
             parser.exit(1, f"error: cannot write or read {exc.filename or ''}: {exc.strerror or exc}\n")
         first = (str(exc).strip().splitlines() or [""])[0]
         parser.exit(1, f"error: unexpected {type(exc).__name__}: {first} (HYDRA_FULL_ERROR=1 shows the traceback)\n")
-    print(f"report: {out / 'report.md'}, {out / 'report.csv'}, {out / 'curves.png'}")
+    extra = f", {out / 'aggregate.csv'}, {out / 'aggregate.png'}" if (out / "aggregate.csv").is_file() else ""
+    print(f"report: {out / 'report.md'}, {out / 'report.csv'}, {out / 'curves.png'}{extra}")
 
 
 if __name__ == "__main__":

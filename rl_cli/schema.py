@@ -6,10 +6,12 @@ caught by OmegaConf at composition time; ``validate`` then checks ranges and con
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from dataclasses import dataclass, field
 from enum import Enum
+from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
@@ -66,6 +68,7 @@ class TD3Config:
     obs_norm_clip: float = 10.0
     reward_scale: float = 1.0
     grad_clip_norm: float | None = None
+    n_step: int = 1  # n-step returns: rewards summed over up to n steps, bootstrap with gamma^m
 
 
 AlgoConfig = TD3Config  # the name before SAC arrived
@@ -96,6 +99,7 @@ class SACConfig:
     obs_norm_clip: float = 10.0
     reward_scale: float = 1.0
     grad_clip_norm: float | None = None
+    n_step: int = 1  # n-step returns: rewards summed over up to n steps, bootstrap with gamma^m
 
 
 @dataclass
@@ -159,6 +163,40 @@ class LogConfig:
 
 
 @dataclass
+class TensorBoardConfig:
+    """TensorBoard under <run dir>/tb is always written (the local source of truth); this option names it."""
+
+
+@dataclass
+class WandbConfig:
+    project: str = "rl_cli"
+    entity: str | None = None
+    group: str | None = None  # null: the sweep directory's name for a sweep's jobs, none for a single run
+    name: str | None = None  # null: the run directory's name
+    tags: list[str] = field(default_factory=list)
+    mode: str | None = None  # online | offline | disabled; null: W&B's own choice (WANDB_MODE, else online)
+
+
+@dataclass
+class MlflowConfig:
+    tracking_uri: str | None = None  # null: MLflow's own (MLFLOW_TRACKING_URI, else its local default)
+    experiment: str | None = None  # null: the sweep directory's name for a sweep's jobs, else rl_cli
+    run_name: str | None = None  # null: the run directory's name
+
+
+@dataclass
+class LoggerConfig:
+    """The trackers a run writes to (conf/logger/); each option sets one key, so options compose."""
+
+    tensorboard: TensorBoardConfig | None = None
+    wandb: WandbConfig | None = None
+    mlflow: MlflowConfig | None = None
+
+
+WANDB_MODES = ("online", "offline", "disabled")
+
+
+@dataclass
 class TrainConfig:
     algo: Any = MISSING  # typed by the chosen option's schema (TD3Config or SACConfig)
     noise: Any = MISSING
@@ -174,6 +212,7 @@ class TrainConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
     resume: str | None = None
 
 
@@ -190,10 +229,65 @@ def job_dirname(num: Any, overrides: str) -> str:
     return f"{name[:JOB_DIRNAME_MAX - 11]}-{digest}"
 
 
+# Keys that never change what a job computes stay out of its directory name, so that re-running a sweep with
+# resume=auto (or other threads, logging, checkpointing or trackers) maps each job to the directory it already has.
+NOT_IN_JOB_NAME = ("resume", "threads", "log", "checkpoint", "logger", "hydra")
+
+
+def _override_key(override: Any) -> str:
+    return str(override.key_or_group)
+
+
+def _computes(key: str) -> bool:
+    return not any(key == skip or key.startswith(f"{skip}.") or key.startswith(f"{skip}/")
+                   for skip in NOT_IN_JOB_NAME)
+
+
+@functools.lru_cache(maxsize=8)
+def _swept_on_command_line(multirun_yaml: str, mtime_ns: int) -> frozenset[str]:
+    """The keys swept by the command line that started the sweep (Hydra's basic sweeper saves it there)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    task = OmegaConf.select(OmegaConf.load(multirun_yaml), "hydra.overrides.task", default=None) or []
+    parsed = OverridesParser.create().parse_overrides([str(o) for o in task])
+    return frozenset(_override_key(o) for o in parsed if o.is_sweep_override())
+
+
+def swept_keys(root: DictConfig) -> set[str] | None:
+    """The keys this sweep varies: its sweeper's params (Optuna's search space) and the command line's sweeps;
+    None where neither says (another sweeper, no multirun.yaml)."""
+    params = OmegaConf.select(root, "hydra.sweeper.params", default=None)
+    keys = {str(k).lstrip("+~") for k in params} if params else set()
+    multirun = Path(str(OmegaConf.select(root, "hydra.sweep.dir", default="."))) / "multirun.yaml"
+    if multirun.is_file():
+        return keys | _swept_on_command_line(str(multirun), multirun.stat().st_mtime_ns)
+    return keys or None
+
+
+def job_name_overrides(root: DictConfig) -> list[str]:
+    """The job's overrides of the swept keys that change what it computes (all such overrides when nothing is
+    known to be swept); index.csv keeps the full list."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    task = [str(o) for o in (OmegaConf.select(root, "hydra.overrides.task", default=None) or [])]
+    parsed = OverridesParser.create().parse_overrides(task)
+    swept = swept_keys(root)
+    chosen = [o for o in parsed if _computes(_override_key(o)) and (swept is None or _override_key(o) in swept)]
+    if not chosen:  # a one-job "sweep" of fixed values: name it by them, as before
+        chosen = [o for o in parsed if _computes(_override_key(o))]
+    return sorted(o.input_line for o in chosen)
+
+
+def _job_dirname_resolver(num: Any, *_old_args: Any, _root_: DictConfig) -> str:
+    """``${job_dirname:${hydra.job.num}}``: the job number and its swept keys (older configs passed the full
+    override_dirname as a second argument: ignored)."""
+    return job_dirname(num, ",".join(job_name_overrides(_root_)))
+
+
 def register_schemas() -> None:
     """Put the schemas where the YAML defaults lists look for them, and the resolvers it uses (idempotent)."""
     if not OmegaConf.has_resolver("job_dirname"):
-        OmegaConf.register_new_resolver("job_dirname", job_dirname)
+        OmegaConf.register_new_resolver("job_dirname", _job_dirname_resolver)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(group="schema/algo", name="td3", node=TD3Config)
@@ -251,6 +345,8 @@ def validate(cfg: DictConfig) -> None:
     _require(0.0 <= algo.gamma < 1.0, "algo.gamma", "in [0, 1)", algo.gamma)
     _require(0.0 < algo.tau <= 1.0, "algo.tau", "in (0, 1]", algo.tau)
     _require(algo.n_critics >= 1, "algo.n_critics", "an integer >= 1", algo.n_critics)
+    _require(algo.get("n_step", 1) >= 1, "algo.n_step", "an integer >= 1 (1: one-step targets)",
+             algo.get("n_step", 1))
     _require(algo.critic_weight_decay >= 0, "algo.critic_weight_decay", ">= 0", algo.critic_weight_decay)
     if algo.grad_clip_norm is not None:
         _require(algo.grad_clip_norm > 0, "algo.grad_clip_norm", "> 0 or null (off)", algo.grad_clip_norm)
@@ -269,6 +365,10 @@ def validate(cfg: DictConfig) -> None:
     _require(16 <= cfg.eval.video_size <= 2048, "eval.video_size", "in [16, 2048] pixels", cfg.eval.video_size)
     if cfg.threads is not None:
         _require(cfg.threads >= 1, "threads", "an integer >= 1 or null (torch's default)", cfg.threads)
+    wandb = OmegaConf.select(cfg, "logger.wandb", default=None)
+    if wandb is not None and wandb.mode is not None:
+        _require(wandb.mode in WANDB_MODES, "logger.wandb.mode", f"one of {', '.join(WANDB_MODES)} or null",
+                 wandb.mode)
     hidden = list(cfg.network.hidden_sizes)
     _require(len(hidden) >= 1 and all(h >= 1 for h in hidden), "network.hidden_sizes",
              "a non-empty list of positive integers", hidden)
@@ -311,11 +411,12 @@ _ALGO_CHECKS = {TD3_AGENT: _check_td3, SAC_AGENT: _check_sac}
 
 
 def with_agent_target(config: dict[str, Any]) -> dict[str, Any]:
-    """A saved config from before SAC (no algo._target_) names the only agent there was: TD3."""
+    """A saved config from before SAC (no algo._target_) names the only agent there was: TD3; one from before
+    n-step returns (no algo.n_step) made one-step targets."""
     algo = config.get("algo")
-    if isinstance(algo, dict) and "_target_" not in algo:
-        return {**config, "algo": {"_target_": TD3_AGENT, **algo}}
-    return config
+    if not isinstance(algo, dict) or ("_target_" in algo and "n_step" in algo):
+        return config
+    return {**config, "algo": {"_target_": TD3_AGENT, "n_step": 1, **algo}}
 
 
 # Keys that must match between a checkpoint and the run that resumes it; the rest (total_steps, eval, log,

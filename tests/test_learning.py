@@ -2,6 +2,7 @@
 
 References measured with Stable-Baselines3 under the same settings on this kind of machine: TD3 -171 and DDPG -156
 on Pendulum-v1 after 10k steps; TD3 holds InvertedPendulum-v5 at 1000 from 30k steps (seeds 0 and 1).
+rl_cli's quick start (experiment=quickstart) reaches 1000 by 35k steps on seeds 0-4.
 SAC on Pendulum-v1 after 10k steps, checked by hand for seeds 0, 1 and 2 (-110, -132, -120; the test runs seed 0):
 rl-train algo=sac env=pendulum seed=<s> total_steps=10000 learning_starts=1000 eval.every=10000 eval.episodes=10.
 
@@ -26,16 +27,27 @@ PENDULUM = ["env=pendulum", "seed=0", "total_steps=10000", "learning_starts=1000
 
 
 # the longest run first: under pytest-xdist it then overlaps the rest of the suite (conftest orders slow first)
-def test_td3_inverted_pendulum_within_40k_steps(tmp_path):
-    cfg = compose_cfg(["experiment=quickstart", "seed=0", "total_steps=40000", "eval.every=5000",
-                       "eval.episodes=10", "log.progress=false"])
-    train(cfg, run_dir=tmp_path)
+def test_quickstart_solves_inverted_pendulum(tmp_path):
+    """make train's preset as it is (35k steps, updates from step 256): seeds 0-4 ended at 1000 on this machine
+    (first reached at 22k-35k steps; seed 0 at 27k, holding it to the end); the test runs seed 0 and asks for the
+    solved return at the end, less a margin of one early fall in ten episodes for another CPU's rounding."""
+    cfg = compose_cfg(["experiment=quickstart", "seed=0", "log.progress=false"])
+    final = train(cfg, run_dir=tmp_path)
     rows = (tmp_path / "eval.csv").read_text().splitlines()[1:]
     returns = [float(row.split(",")[2]) for row in rows]
-    assert max(returns) >= 950, f"TD3 on InvertedPendulum-v5 eval returns: {returns}"
+    assert int(rows[-1].split(",")[0]) == 35000
+    assert final >= 900, f"TD3 on InvertedPendulum-v5 eval returns: {returns}"
 
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
 def test_pendulum_10k_steps(algo, tmp_path):
     final = train(compose_cfg([*PENDULUM, f"algo={algo}"]), run_dir=tmp_path)
     assert final >= -250, f"{algo} on Pendulum-v1 reached {final:.1f} after 10k steps"
+
+
+def test_td3_n_step_3_pendulum_10k_steps(tmp_path):
+    """3-step returns (algo.n_step=3), checked by hand for seeds 0, 1 and 2: -112, -133, -120, where one-step TD3
+    reaches -202 on seed 0 (test_pendulum_10k_steps): the threshold sits between the two, so an n-step target that
+    learns no better than the one-step one fails."""
+    final = train(compose_cfg([*PENDULUM, "algo=td3", "algo.n_step=3"]), run_dir=tmp_path)
+    assert final >= -180, f"TD3 with algo.n_step=3 on Pendulum-v1 reached {final:.1f} after 10k steps"

@@ -1,0 +1,185 @@
+"""Trackers for real, without network: W&B in offline mode (its .wandb run file read back with wandb's own protobuf
+records) and MLflow on a local file store (read back with MLflow's own MlflowClient), through rl-train's entry."""
+
+from __future__ import annotations
+
+import csv
+import json
+import struct
+import sys
+from pathlib import Path
+
+import pytest
+
+from .conftest import TINY, compose_cfg, train_cli
+
+wandb_pb2 = pytest.importorskip("wandb.proto.wandb_internal_pb2")
+mlflow_client = pytest.importorskip("mlflow.tracking")
+
+# InvertedPendulum renders offscreen through MuJoCo (Pendulum would need pygame), so the eval video is recorded too
+TRACKED = [o for o in TINY if not o.startswith("env=")] + ["env=inverted_pendulum", "logger=many",
+                                                          "eval.record_video=true", "eval.video_size=32"]
+WANDB_BLOCK = 32768  # the .wandb file is a LevelDB-style log: 32 KiB blocks of records with 7-byte headers
+
+
+def wandb_records(path: Path) -> list:
+    """Every record of an offline W&B run file, decoded with wandb's own protobuf schema."""
+    data = path.read_bytes()
+    assert data[:4] == b":W&B", path
+    records, pos, chunk = [], 7, b""
+    while pos + 7 <= len(data):
+        left = WANDB_BLOCK - pos % WANDB_BLOCK
+        if left < 7:  # block trailer padding
+            pos += left
+            continue
+        _crc, length, kind = struct.unpack("<IHB", data[pos:pos + 7])
+        if length == 0 and kind == 0:
+            pos += left
+            continue
+        chunk += data[pos + 7:pos + 7 + length]
+        pos += 7 + length
+        if kind in (1, 4):  # a full record, or the last piece of one
+            record = wandb_pb2.Record()
+            record.ParseFromString(chunk)
+            records.append(record)
+            chunk = b""
+    return records
+
+
+def wandb_run(run_dir: Path) -> dict:
+    (path,) = (run_dir / "wandb").glob("offline-run-*/run-*.wandb")
+    out: dict = {"history": [], "summary": {}, "config": {}, "exit": None, "media": sorted(
+        p.name for p in path.parent.glob("files/media/**/*.gif"))}
+    for record in wandb_records(path):
+        kind = record.WhichOneof("record_type")
+        if kind == "run":
+            out.update(id=record.run.run_id, group=record.run.run_group, project=record.run.project)
+            out["config"] = {item.key: json.loads(item.value_json) for item in record.run.config.update}
+        elif kind == "history":
+            out["history"].append({"/".join(i.nested_key) or i.key: json.loads(i.value_json)
+                                   for i in record.history.item})
+        elif kind == "summary":
+            out["summary"].update({"/".join(i.nested_key) or i.key: json.loads(i.value_json)
+                                   for i in record.summary.update})
+        elif kind == "exit":
+            out["exit"] = record.exit.exit_code
+    return out
+
+
+def eval_rows(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "eval.csv", newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+@pytest.fixture(autouse=True)
+def offline(monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+
+
+@pytest.mark.slow
+def test_a_sweep_logs_to_wandb_and_mlflow_one_group_and_experiment(tmp_path):
+    sweep = tmp_path / "my_sweep"
+    uri = f"file:{tmp_path / 'mlruns'}"
+    result = train_cli("-m", "seed=0,1", *TRACKED, f"logger.mlflow.tracking_uri={uri}", f"hydra.sweep.dir={sweep}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "wandb:" not in result.stdout + result.stderr  # W&B's own console lines stay off
+    jobs = sorted(p for p in sweep.iterdir() if (p / "eval.csv").is_file())
+    assert [p.name for p in jobs] == ["0_seed=0", "1_seed=1"]
+
+    runs = [wandb_run(job) for job in jobs]
+    assert {r["group"] for r in runs} == {"my_sweep"} and len({r["id"] for r in runs}) == 2
+    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name("my_sweep")
+    assert experiment is not None
+    mlruns = {r.info.run_name: r for r in client.search_runs([experiment.experiment_id])}
+    assert sorted(mlruns) == [p.name for p in jobs]
+
+    for job, wb in zip(jobs, runs, strict=True):
+        evals = eval_rows(job)
+        returns = [float(r["return_mean"]) for r in evals]
+        seed = int(job.name[-1])
+        # W&B: the config, every eval row at its env step, the videos, the final and best return, a clean exit
+        assert wb["config"]["seed"] == seed and wb["config"]["algo"]["name"] == "td3"
+        logged = [(h["env_step"], h["eval/return_mean"]) for h in wb["history"] if "eval/return_mean" in h]
+        assert logged == [(int(r["step"]), float(r["return_mean"])) for r in evals]
+        assert any("loss/critic" in h for h in wb["history"])
+        assert len(wb["media"]) == len(evals)  # one GIF per evaluation
+        assert wb["summary"]["hparams/final_return"] == returns[-1]
+        assert wb["summary"]["hparams/best_return"] == max(returns)
+        assert wb["exit"] == 0
+        # MLflow: params, metric history, videos and config as artifacts, FINISHED
+        run = client.get_run(mlruns[job.name].info.run_id)
+        assert run.info.status == "FINISHED"
+        assert run.data.params["seed"] == str(seed) and run.data.params["algo.name"] == "td3"
+        history = client.get_metric_history(run.info.run_id, "eval/return_mean")
+        assert [(m.step, m.value) for m in history] == [(int(r["step"]), float(r["return_mean"])) for r in evals]
+        assert run.data.metrics["hparams/final_return"] == returns[-1]
+        assert run.data.metrics["hparams/best_return"] == max(returns)
+        artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
+        assert "config.yaml" in artifacts
+        videos = client.list_artifacts(run.info.run_id, "eval/video")
+        assert len(videos) == len(evals) and all(v.path.endswith(".gif") for v in videos)
+        assert json.loads((job / "trackers.json").read_text()) == {"wandb": wb["id"], "mlflow": run.info.run_id}
+
+
+@pytest.mark.slow
+def test_a_single_run_uses_the_default_mlflow_experiment_and_no_wandb_group(tmp_path):
+    uri = f"file:{tmp_path / 'mlruns'}"
+    run_dir = tmp_path / "run"
+    result = train_cli(*TINY, "logger=[wandb,mlflow]", f"logger.mlflow.tracking_uri={uri}",
+                       "logger.wandb.tags=[quick]", f"hydra.run.dir={run_dir}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    wb = wandb_run(run_dir)
+    assert wb["group"] == "" and wb["project"] == "rl_cli" and wb["exit"] == 0
+    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
+    assert run.info.run_name == "run" and run.info.status == "FINISHED"
+    final = float(eval_rows(run_dir)[-1]["return_mean"])
+    assert run.data.metrics["hparams/final_return"] == final == wb["summary"]["hparams/final_return"]
+
+
+@pytest.mark.parametrize("backend", ["wandb", "mlflow"])
+def test_a_missing_tracker_package_is_one_line_before_anything_runs(backend, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, backend, None)  # how Python marks a module as not importable
+    run_dir = tmp_path / "run"
+    result = train_cli(*TINY, f"logger={backend}", f"hydra.run.dir={run_dir}")
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: logger.{backend} needs the '{backend}' package"), lines
+    assert f"pip install 'rl-cli[{backend}]'" in lines[0]
+    assert not any((run_dir / name).exists() for name in ("eval.csv", "tb", ".hydra", "checkpoints"))
+
+
+@pytest.mark.parametrize(("option", "backends"), [
+    ([], {"tensorboard"}), (["logger=wandb"], {"wandb"}), (["logger=mlflow"], {"mlflow"}),
+    (["logger=many"], {"tensorboard", "wandb", "mlflow"}), (["logger=[wandb,mlflow]"], {"wandb", "mlflow"}),
+])
+def test_logger_options_are_keyed_by_backend_so_they_compose(option, backends):
+    cfg = compose_cfg(option)
+    assert {key for key, value in cfg.logger.items() if value is not None} == backends
+    if "wandb" in backends:
+        assert cfg.logger.wandb.project == "rl_cli" and cfg.logger.wandb.group is None
+
+
+def test_bad_wandb_mode_is_refused():
+    result = train_cli(*TINY, "logger=wandb", "logger.wandb.mode=sometimes")
+    assert result.returncode == 2
+    assert result.stderr.strip() == ("error: logger.wandb.mode='sometimes' is not allowed: must be one of online, "
+                                     "offline, disabled or null")
+
+
+@pytest.mark.slow
+def test_a_resumed_run_continues_its_mlflow_run(tmp_path):
+    uri = f"file:{tmp_path / 'mlruns'}"
+    run_dir = tmp_path / "run"
+    args = [*TINY, "logger=mlflow", f"logger.mlflow.tracking_uri={uri}", f"hydra.run.dir={run_dir}"]
+    first = train_cli(*args)
+    assert first.returncode == 0, first.stderr[-2000:]
+    again = train_cli(*[a for a in args if not a.startswith("total_steps=")], "total_steps=600", "resume=auto")
+    assert again.returncode == 0, again.stderr[-2000:]
+    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
+    assert json.loads((run_dir / "trackers.json").read_text()) == {"mlflow": run.info.run_id}
+    history = client.get_metric_history(run.info.run_id, "eval/return_mean")
+    assert [m.step for m in history] == [200, 400, 600] and run.info.status == "FINISHED"
