@@ -12,12 +12,13 @@ PYTEST_ARGS ?=
 # worksteal lets an idle worker take tests queued on the busy one
 TEST_WORKERS ?= 2
 BENCHMARK_ARGS ?=
+MINUTES ?= 120
 
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(EXTRAS)
 export MUJOCO_GL ?= egl
 
-.PHONY: venv system-deps train test test-fast lint bench benchmark clean
+.PHONY: venv system-deps train test test-fast lint bench benchmark benchmark-collect clean
 
 venv: $(STAMP)
 
@@ -51,10 +52,15 @@ bench:
 	$(MAKE) venv EXTRAS=dev,bench
 	$(BIN)/python benchmarks/sps.py
 	$(BIN)/python benchmarks/checkpoint_cost.py
+	$(BIN)/python benchmarks/nstep_sps.py
 
-# TD3 and DDPG on Hopper-v5 and HalfCheetah-v5, 300k steps, 3 seeds (hours); re-run to continue where it stopped
+# The MuJoCo benchmark queue (benchmarks/mujoco/queue.csv): start, in the background, the next runs that finish
+# within MINUTES; benchmark-collect records the finished ones and rebuilds the report and tables
 benchmark: venv
-	$(BIN)/python benchmarks/mujoco/run.py $(BENCHMARK_ARGS)
+	$(BIN)/python benchmarks/mujoco/run.py --next --minutes $(MINUTES) $(BENCHMARK_ARGS)
+
+benchmark-collect: venv
+	$(BIN)/python benchmarks/mujoco/run.py --collect
 
 clean:
 	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache

@@ -330,7 +330,7 @@ def fmt_cell(values: list[float], low: float, high: float) -> str:
     return f"{mean:.0f} [{low:.0f}, {high:.0f}] (n={len(values)})" if len(values) > 1 else f"{mean:.0f} (n=1)"
 
 
-def tables(runs: list, cells: list[Cell]) -> str:
+def tables(runs: list, cells: list[Cell]) -> tuple[str, str]:
     """The README's matrix (task x algorithm at 300k beside the published figures) and a per-cell detail table."""
     sys.path.insert(0, str(REPO))
     from rl_cli.report import bootstrap_ci
@@ -340,8 +340,9 @@ def tables(runs: list, cells: list[Cell]) -> str:
         by_cell.setdefault((run.env_id, str(run.path.name).split("_")[0]), []).append(run)
     envs = list(dict.fromkeys(c.env_id for c in cells))
     names = list(dict.fromkeys(c.name for c in cells))
-    lines = ["| task | " + " | ".join(f"{n} at 300k" for n in names) + " | TD3 paper | published SAC "
-             "| article's typical DDPG / TD3 / SAC |", "|---|" + "---|" * len(names) + "---|---|---|"]
+    lines = ["| task | " + " | ".join(f"{n} at 300k" for n in names) + " | TD3 paper at 300k (v1, 10 seeds) "
+             "| published SAC at 300k (v4, 10 seeds) | article's typical DDPG / TD3 / SAC |",
+             "|---|" + "---|" * len(names) + "---|---|---|"]
     for env in envs:
         row = []
         for name in names:
@@ -351,8 +352,9 @@ def tables(runs: list, cells: list[Cell]) -> str:
         typical = " / ".join(f"~{v:,}" for v in ARTICLE_TYPICAL[env]) if env in ARTICLE_TYPICAL else "-"
         lines.append(f"| {env} | " + " | ".join(row) + f" | {PAPER_TD3_300K.get(env, '-')} | "
                      f"{PUBLISHED_SAC_300K.get(env, '-')} | {typical} |")
-    lines += ["", "| task | run | seeds | mean at 100k | mean at 300k | per seed at 300k | TD3 paper at 100k |",
-              "|---|---|---|---|---|---|---|"]
+    matrix = "\n".join(lines) + "\n"
+    lines = ["| task | run | seeds | mean at 100k | mean at 300k | per seed at 300k | TD3 paper at 100k |",
+             "|---|---|---|---|---|---|---|"]
     for env in envs:
         for name in names:
             group = sorted(by_cell.get((env, name), []), key=lambda r: r.seed)
@@ -366,7 +368,7 @@ def tables(runs: list, cells: list[Cell]) -> str:
             per_seed = ", ".join(f"{r.final_return:.0f} (seed {r.seed})" for r in group)
             paper = PAPER_TD3_100K.get(env, "-") if name == "td3" else "-"
             lines.append(f"| {env} | {name} | {len(group)} | {means[0]} | {means[1]} | {per_seed} | {paper} |")
-    return "\n".join(lines) + "\n"
+    return matrix, "\n".join(lines) + "\n"
 
 
 def put_in_readme(path: Path, table: str) -> None:
@@ -387,11 +389,11 @@ def collect() -> None:
     from rl_cli.report import write_report
 
     write_report(runs, RESULTS)
-    table = tables(runs, cells)
-    (RESULTS / "table.md").write_text(table)
-    for readme in (REPO / "README.md", HERE / "README.md"):
-        put_in_readme(readme, table)
-    print(table)
+    matrix, detail = tables(runs, cells)
+    (RESULTS / "table.md").write_text(f"{matrix}\n{detail}")
+    put_in_readme(REPO / "README.md", matrix)
+    put_in_readme(HERE / "README.md", f"{matrix}\n{detail}")
+    print(f"{matrix}\n{detail}")
 
 
 def status() -> None:
