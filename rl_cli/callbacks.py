@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 from collections import Counter
 from dataclasses import dataclass, field
@@ -13,7 +14,9 @@ from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
+from rl_cli import signals
 from rl_cli.runs import sweep_rows, write_sweep_index
+from rl_cli.sweepstop import SweepWatcher
 
 
 @dataclass
@@ -23,6 +26,7 @@ class SweepSummary:
     index: Path | None
     counts: Counter = field(default_factory=Counter)
     failures: list[dict[str, Any]] = field(default_factory=list)
+    signum: int | None = None  # the signal that stopped the sweep
 
     @property
     def failed(self) -> int:
@@ -32,6 +36,9 @@ class SweepSummary:
         total = sum(self.counts.values())
         parts = ", ".join(f"{n} {status}" for status, n in sorted(self.counts.items()))
         index = self.index.absolute() if self.index is not None else "none (no job directory was made)"
+        if self.signum is not None:
+            return (f"sweep stopped by {signal.Signals(self.signum).name}: {total} jobs: {parts}; index: {index}; "
+                    "the same command with resume=auto continues each job where it stopped")
         lines = [f"sweep: {total} jobs: {parts}; index: {index}"]
         lines += [f"  job {row['job']} {row['status']}: {row['error']}"
                   + (f" (log: {row['log']})" if row["log"] else "") for row in self.failures]
@@ -39,6 +46,7 @@ class SweepSummary:
 
 
 _last_summary: SweepSummary | None = None
+_watcher: SweepWatcher | None = None  # the running sweep's (this process is its parent)
 
 
 def take_sweep_summary() -> SweepSummary | None:
@@ -46,6 +54,36 @@ def take_sweep_summary() -> SweepSummary | None:
     global _last_summary
     summary, _last_summary = _last_summary, None
     return summary
+
+
+def sweep_running() -> bool:
+    return _watcher is not None
+
+
+def close_sweep_watcher() -> None:
+    global _watcher
+    if _watcher is not None:
+        _watcher.close()
+        _watcher = None
+
+
+def _summarise(sweep_dir: Path) -> SweepSummary:
+    index = _refresh_index(sweep_dir)
+    try:
+        rows = sweep_rows(sweep_dir)
+    except Exception:
+        rows = []
+    failures = [row for row in rows if row["status"] in ("failed", "unreadable", "mixed")]
+    return SweepSummary(index, Counter(row["status"] for row in rows), failures, signals.first_signal())
+
+
+def stopped_sweep_summary() -> SweepSummary | None:
+    """The summary of a sweep that a signal ended before Hydra's end-of-sweep callback ran (the basic launcher)."""
+    if _watcher is None or signals.first_signal() is None:
+        return None
+    sweep_dir = _watcher.sweep_dir
+    close_sweep_watcher()
+    return _summarise(sweep_dir)
 
 
 def _refresh_index(sweep_dir: Any) -> Path | None:
@@ -63,13 +101,13 @@ class SweepIndex(Callback):
         if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
             _refresh_index(HydraConfig.get().sweep.dir)
 
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        """This process is the sweep's parent: a signal from now on stops the whole sweep (rl_cli.sweepstop)."""
+        global _watcher
+        close_sweep_watcher()
+        _watcher = SweepWatcher(Path(str(config.hydra.sweep.dir)))
+
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         global _last_summary
-        sweep_dir = Path(str(config.hydra.sweep.dir))
-        index = _refresh_index(sweep_dir)
-        try:
-            rows = sweep_rows(sweep_dir)
-        except Exception:
-            rows = []
-        failures = [row for row in rows if row["status"] in ("failed", "unreadable", "mixed")]
-        _last_summary = SweepSummary(index, Counter(row["status"] for row in rows), failures)
+        close_sweep_watcher()
+        _last_summary = _summarise(Path(str(config.hydra.sweep.dir)))

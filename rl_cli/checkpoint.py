@@ -13,6 +13,7 @@ import random
 import re
 import sys
 import tempfile
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,8 @@ import torch
 from rl_cli.errors import CheckpointError, WriteError
 
 FORMAT = "rl_cli-checkpoint-1"
+# Kept in both a checkpoint and its buffer file, so a buffer file that is not the checkpoint's own is refused.
+TIE_KEY = "rl_cli_tie"
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
 
 
@@ -141,12 +144,34 @@ class Resumable:
         return int(self.state["counters"]["step"])
 
 
+def buffer_tie(run_id: str, step: int, buffer_state: dict[str, Any]) -> dict[str, Any]:
+    """What ties a buffer file to its checkpoint: the writing process's random id, the step and the fill."""
+    return {"run_id": run_id, "step": int(step), "size": int(buffer_state["size"]),
+            "transitions": int(buffer_state.get("transitions", -1))}
+
+
+def check_buffer_tie(checkpoint: Path, state: dict[str, Any], buffer_file: Path, buffer: dict[str, Any]) -> None:
+    """A checkpoint written with a tie accepts only the buffer file written with it (older ones carry none)."""
+    expected = state.get("buffer_tie")
+    if not isinstance(expected, dict):
+        return  # a checkpoint from before the tie: nothing to compare
+    found = buffer.get(TIE_KEY)
+    if not isinstance(found, dict):
+        raise CheckpointError(f"replay buffer {buffer_file} is not the one written with {checkpoint} "
+                              "(it carries no tie to it)")
+    for key in ("run_id", "step", "size", "transitions"):
+        if found.get(key) != expected.get(key):
+            what = "another run" if key == "run_id" else f"{key} {found.get(key)}, the checkpoint's {expected.get(key)}"
+            raise CheckpointError(f"replay buffer {buffer_file} is not the one written with {checkpoint} ({what})")
+
+
 class Checkpointer:
     """Owns the checkpoints/ directory of one run."""
 
     def __init__(self, run_dir: Path, keep: int = 2, replay_buffer: bool = True):
         self.dir = Path(run_dir) / "checkpoints"
         self.keep, self.replay_buffer = keep, replay_buffer
+        self.run_id = uuid.uuid4().hex  # this process's; no other run's buffer file can carry it
 
     @property
     def last_path(self) -> Path:
@@ -164,10 +189,11 @@ class Checkpointer:
         """Write step_<step>.pt (its buffer file first), point last.pt at it, drop the oldest beyond ``keep``."""
         path = self.dir / f"step_{step:010d}.pt"
         with_buffer = buffer_state is not None and self.replay_buffer
+        tie = buffer_tie(self.run_id, step, buffer_state) if with_buffer else None
         try:
             if with_buffer:
-                save_atomic(buffer_state, self.buffer_path(path))
-            save_atomic({**state, "format": FORMAT, "has_buffer": with_buffer,
+                save_atomic({**buffer_state, TIE_KEY: tie}, self.buffer_path(path))
+            save_atomic({**state, "format": FORMAT, "has_buffer": with_buffer, "buffer_tie": tie,
                          "buffer_file": self.buffer_path(path).name if with_buffer else None}, path)
         except BaseException:  # the older checkpoints and last.pt are untouched; drop the new half
             if not path.exists():
@@ -227,6 +253,8 @@ class Checkpointer:
                 raise CheckpointError(f"replay buffer {buffer_file} is {_describe(exc)}") from exc
             if not isinstance(buffer, dict) or "size" not in buffer:
                 raise CheckpointError(f"replay buffer {buffer_file} is damaged: not a replay buffer state")
+            check_buffer_tie(Path(path), state, buffer_file, buffer)
+            buffer = {k: v for k, v in buffer.items() if k != TIE_KEY}
         return Resumable(path, state, buffer, source_run=Path(path).parent.parent)
 
 

@@ -176,6 +176,10 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
     else:
         c.agent.obs_normalizer.update(torch.as_tensor(obs))
     c.logger.open()
+    # log repair (issue 21): an eval row lost at the checkpoint's own step is recomputed; it depends only on the policy
+    if resume is not None and state.last_eval_step == state.step and c.logger.eval_rows_end not in (None, state.step):
+        lost = run_episodes(c.agent, c.eval_env, s.eval_episodes, s.eval_seed)
+        c.logger.restore_eval(lost.row(state.step, state.episodes.episodes))
     started = log_clock = time.perf_counter()
     log_step, paused = state.step, 0.0
 

@@ -16,6 +16,7 @@ import os
 import re
 import shutil
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from rl_cli.errors import RunDirError
@@ -142,26 +143,83 @@ def copy_logs(source_run: Path, run_dir: Path) -> None:
         shutil.copytree(source_run / "tb", run_dir / "tb", dirs_exist_ok=True)
 
 
-def cut_csv(path: Path, step: int) -> int:
-    """Keep the header and the complete rows up to ``step``; returns how many lines were dropped.
+@dataclass
+class CsvRepair:
+    """What repair_csv did: rows after the step dropped (the resumed run writes them again), damaged rows set aside."""
 
-    A row is complete when it ends in a newline, has the header's number of fields and a whole-number step. The
-    file is cut at the first row that is not (a torn write, garbage), so nothing is ever appended after one.
+    dropped: int = 0
+    set_aside: list[int] = field(default_factory=list)  # line numbers, moved to <csv>.damaged
+    last_step: int | None = None  # the step of the last row kept
+
+
+def damaged_path(path: Path) -> Path:
+    return Path(path).with_name(Path(path).name + ".damaged")
+
+
+def _valid_row(line: str, fields: list[str], width: int) -> bool:
+    """A complete row: a newline, the header's number of fields, a whole-number step, numbers or blanks after it."""
+    if not line.endswith("\n") or len(fields) != width or not fields[0].isdigit():
+        return False
+    try:
+        [float(value) for value in fields[1:] if value != ""]
+    except ValueError:
+        return False
+    return True
+
+
+def repair_csv(path: Path, step: int) -> CsvRepair:
+    """Keep the header and every valid row up to ``step``, in order; set each damaged row aside.
+
+    A damaged row (torn by a kill, garbage) never costs the valid rows after it: it is moved to ``<csv>.damaged``
+    and named in one line, unless its step is past ``step`` (then it is dropped like the valid rows there, which the
+    resumed run writes again). Nothing is ever appended after a torn row.
     """
+    repair = CsvRepair()
     if not path.exists():
-        return 0
-    text = path.read_text(errors="replace")
-    lines = text.splitlines(keepends=True)
-    if not lines or not lines[0].endswith("\n"):
+        return repair
+    lines = path.read_text(errors="replace").splitlines(keepends=True)
+    if not lines:
+        return repair
+    if not lines[0].endswith("\n"):
+        header_lost = list(range(1, len(lines) + 1))
+        _set_aside(path, lines, header_lost)
         path.write_text("")
-        return len(lines)
+        repair.set_aside = header_lost
+        return repair
     width = len(next(csv.reader([lines[0]])))
-    kept = [lines[0]]
-    for line in lines[1:]:
+    kept, damaged = [lines[0]], []
+    for number, line in enumerate(lines[1:], start=2):
         fields = next(csv.reader([line]), [])
-        if not line.endswith("\n") or len(fields) != width or not fields[0].isdigit() or int(fields[0]) > step:
-            break
-        kept.append(line)
+        head = fields[0].strip() if fields else ""
+        if _valid_row(line, fields, width):
+            if int(fields[0]) > step:
+                repair.dropped += 1
+                continue
+            kept.append(line)
+            repair.last_step = int(fields[0])
+        elif head.isdigit() and int(head) > step:
+            repair.dropped += 1
+        else:
+            damaged.append(number)
+    if damaged:
+        _set_aside(path, lines, damaged)
     if len(kept) != len(lines):
         path.write_text("".join(kept))
-    return len(lines) - len(kept)
+    repair.set_aside = damaged
+    return repair
+
+
+def _set_aside(path: Path, lines: list[str], numbers: list[int]) -> None:
+    aside = damaged_path(path)
+    with open(aside, "a") as handle:
+        for number in numbers:
+            handle.write(lines[number - 1] if lines[number - 1].endswith("\n") else lines[number - 1] + "\n")
+    which = ", ".join(map(str, numbers[:5])) + (f" and {len(numbers) - 5} more" if len(numbers) > 5 else "")
+    print(f"warning: {path}: {len(numbers)} damaged row(s) (line {which}) set aside in {aside}; every valid row "
+          "is kept", file=sys.stderr, flush=True)
+
+
+def cut_csv(path: Path, step: int) -> int:
+    """repair_csv, returning how many lines left the file."""
+    repair = repair_csv(path, step)
+    return repair.dropped + len(repair.set_aside)

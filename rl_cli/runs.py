@@ -20,6 +20,8 @@ from rl_cli.errors import ConfigError
 INDEX_FIELDS = ("job", "status", "last_eval_step", "total_steps", "final_return", "overrides", "dir", "error", "log")
 # A sweep job that failed leaves this file in its directory: the one-line error, then the traceback.
 FAILURE_FILE = "error.txt"
+# A sweep job stopped by a signal leaves this file: where it stopped and its checkpoint (removed when it resumes).
+STOP_FILE = "stopped.txt"
 
 
 @dataclass
@@ -144,13 +146,17 @@ def read_run(path: Path) -> RunRecord:
 def find_runs(paths: list[Path]) -> list[RunRecord]:
     """Every run directory at or below each path, in a stable order; ConfigError for a path that holds none."""
     runs: list[RunRecord] = []
+    seen: set[Path] = set()  # a run reached twice (given twice, or inside a sweep also given) counts once
     for path in map(Path, paths):
         if not path.exists():
             raise ConfigError(f"{path}: no such directory")
         found = [path] if is_run_dir(path) else sorted(p.parent for p in path.rglob("eval.csv") if is_run_dir(p.parent))
         if not found:
             raise ConfigError(f"{path}: holds no run directory (eval.csv beside .hydra/config.yaml)")
-        runs.extend(read_run(p) for p in found)
+        for run in found:
+            if run.resolve() not in seen:
+                seen.add(run.resolve())
+                runs.append(read_run(run))
     return runs
 
 
@@ -188,6 +194,9 @@ def index_row(path: Path) -> dict[str, Any]:
     if failure.is_file():
         first = failure.read_text(errors="replace").split("\n", 1)[0]
         row.update(status="failed", error=first, log=f"{path.name}/{FAILURE_FILE}")
+    elif (path / STOP_FILE).is_file():
+        first = (path / STOP_FILE).read_text(errors="replace").split("\n", 1)[0]
+        row.update(status="stopped", error=first, log=f"{path.name}/{STOP_FILE}")
     return row
 
 

@@ -1,8 +1,9 @@
 """Graceful stop on SIGTERM / SIGINT (and a preemption signal another library handles, e.g. submitit's USR2).
 
 The first signal only sets a flag; the loop then writes a checkpoint, flushes its logs and stops. A second Ctrl-C
-stops at once. A handler that was installed before ours (submitit's requeue) is called after the checkpoint, so
-the two chain instead of replacing each other.
+stops at once. rl-train installs one for its whole process (start-up included: a Ctrl-C while torch loads stops
+before anything is written) and the loop one more. A handler that was installed before ours (submitit's requeue)
+is called after the checkpoint, so the two chain instead of replacing each other.
 """
 
 from __future__ import annotations
@@ -13,13 +14,39 @@ from collections.abc import Callable, Iterator
 from types import FrameType
 from typing import Any
 
+# The first SIGTERM or SIGINT this process received, whoever's handler caught it: a sweep's parent stops
+# dispatching on it, and a job that starts after it never begins.
+_first: int | None = None
+
+
+def first_signal() -> int | None:
+    return _first
+
+
+def reset() -> None:
+    """Forget an earlier signal (a new rl-train in the same process, as the tests run it)."""
+    global _first
+    _first = None
+
 
 class StopRequested(Exception):
-    """Raised by the loop after its checkpoint, so the entry point can exit with 128 + signal number."""
+    """Raised by the loop after its checkpoint (or before anything was written: checkpoint None), so the entry
+    point can exit with 128 + signal number."""
 
-    def __init__(self, signum: int, step: int, checkpoint: str):
-        super().__init__(f"stopped by {signal.Signals(signum).name} at step {step}; checkpoint: {checkpoint}")
+    def __init__(self, signum: int, step: int | None, checkpoint: str | None):
+        name = signal.Signals(signum).name
+        super().__init__(f"stopped by {name} at step {step}; checkpoint: {checkpoint}" if checkpoint is not None
+                         else f"stopped by {name} during start-up, before anything was written")
         self.signum, self.step, self.checkpoint = signum, step, checkpoint
+
+
+class SweepStopped(BaseException):
+    """A job of a sweep run in rl-train's own process stopped on a signal: no other job starts (a BaseException
+    so that Hydra's launcher, which records a job's Exception and goes on, lets it through)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 
 class GracefulStop:
@@ -36,12 +63,16 @@ class GracefulStop:
         return self.signum is not None
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
+        global _first
         if self.signum == signal.SIGINT and signum == signal.SIGINT:
             if self.writing:
                 self.interrupt_pending = True  # raised when the write is complete
                 return
             raise KeyboardInterrupt  # second Ctrl-C: stop now
-        self.signum = signum
+        if self.signum is None:  # the first one decides (a sweep's parent forwards a SIGTERM after a Ctrl-C)
+            self.signum = signum
+        if _first is None and signum != signal.SIGUSR2:
+            _first = signum
 
     @contextlib.contextmanager
     def writes(self) -> Iterator[None]:
@@ -55,6 +86,8 @@ class GracefulStop:
             raise KeyboardInterrupt
 
     def install(self) -> GracefulStop:
+        if _first is not None and self.signum is None:
+            self.signum = _first  # a signal during start-up stops at the first safe point
         for signum in self.WATCHED:
             previous = signal.getsignal(signum)
             if signum == signal.SIGUSR2 and not callable(previous):

@@ -6,8 +6,10 @@ and checked before anything in it is written, and every resume check happens bef
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import signal
 import sys
 import traceback
 from pathlib import Path
@@ -17,15 +19,16 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from rl_cli import callbacks
+from rl_cli import callbacks, signals
 from rl_cli.config_errors import format_config_error, is_config_error
 from rl_cli.errors import CheckpointError, Diverged, RunDirError, WriteError
 from rl_cli.launchers import threads_for_job
 from rl_cli.paths import CONF_DIR
 from rl_cli.rundir import RunDirLock, clean_temp_files, copy_logs, existing_run_files, start_logs_clean
-from rl_cli.runs import FAILURE_FILE, write_failure
+from rl_cli.runs import FAILURE_FILE, STOP_FILE, write_failure
 from rl_cli.schema import check_resume_compatible, register_schemas, validate, with_agent_target
-from rl_cli.signals import GracefulStop, StopRequested
+from rl_cli.signals import GracefulStop, StopRequested, SweepStopped
+from rl_cli.sweepstop import JobGuard
 
 register_schemas()
 
@@ -41,6 +44,7 @@ def _show_tracebacks() -> bool:
 def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
     """Train one run into run_dir (Hydra's output dir by default) and return its final eval return mean."""
     validate(cfg)  # before torch, gymnasium and TensorBoard load: a bad value answers fast
+    _stop_if_signalled()
     run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
     print(f"run directory: {run_dir}", flush=True)
     lock = RunDirLock(run_dir).acquire()
@@ -77,9 +81,15 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
             print(f"torch threads: {threads} ({why})", flush=True)
     # in memory only: an env, kwargs or buffer size that fails here leaves the run directory as it was
     components, settings = build(cfg, run_dir, resumable)
+    try:
+        _stop_if_signalled()  # a signal during start-up: stop before the first write
+    except StopRequested:
+        components.close()
+        raise
     # every check has passed: from here on the run directory is this run's to write
     _save_hydra_files(cfg, run_dir)
     (run_dir / FAILURE_FILE).unlink(missing_ok=True)
+    (run_dir / STOP_FILE).unlink(missing_ok=True)
     if resumable is None and existing:
         print(f"resume=auto: no checkpoint in {run_dir / 'checkpoints'}: starting from step 0, and its old logs "
               f"({', '.join(existing)}) start clean", flush=True)
@@ -94,6 +104,9 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
     if not cfg.checkpoint.replay_buffer:
         print("warning: checkpoint.replay_buffer=false: a resume from these checkpoints will be inexact",
               file=sys.stderr)
+    if cfg.total_steps <= cfg.learning_starts:
+        print(f"warning: total_steps={cfg.total_steps} <= learning_starts={cfg.learning_starts}: no update happens; "
+              "the final eval return is that of the untrained policy", file=sys.stderr)
     stop = GracefulStop().install()
     try:
         final_return = train_loop(components, settings, resumable, stop)
@@ -105,6 +118,13 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
     print(f"checkpoints: {run_dir / 'checkpoints'}")
     print(f"final eval return: {final_return}", flush=True)
     return final_return if math.isfinite(final_return) else float("-inf")
+
+
+def _stop_if_signalled() -> None:
+    """A SIGTERM or Ctrl-C that came before the loop began: stop with nothing written."""
+    signum = signals.first_signal()
+    if signum is not None:
+        raise StopRequested(signum, None, None)
 
 
 def _save_hydra_files(cfg: DictConfig, run_dir: Path) -> None:
@@ -133,6 +153,16 @@ def _in_multirun() -> bool:
     return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
 
 
+def _unwritable_run_dir(exc: BaseException) -> str | None:
+    """Hydra's log file cannot be opened (a read-only run dir, a read-only mount): the line naming the directory."""
+    cause = exc.__cause__
+    if isinstance(exc, ValueError) and "Unable to configure handler" in str(exc) and isinstance(cause, OSError):
+        where = Path(cause.filename).parent if cause.filename else "the run directory"
+        key = "hydra.sweep.dir" if _in_multirun() else "hydra.run.dir"
+        return f"error: {key}={where}: cannot write there ({cause.strerror or cause})"
+    return None
+
+
 def _os_error_line(exc: OSError) -> str:
     where = f"{exc.filename}: " if exc.filename else ""
     return f"cannot write or read {where}{exc.strerror or exc}"
@@ -158,6 +188,8 @@ def failure(exc: BaseException) -> tuple[int, str]:
         return 1, f"error: {_os_error_line(exc)}"
     if isinstance(exc, MemoryError):
         return 1, "error: out of memory (a smaller algo.buffer_size or algo.batch_size needs less)"
+    if (line := _unwritable_run_dir(exc)) is not None:
+        return 2, line
     text = str(exc).strip().splitlines()
     return 1, (f"error: unexpected {type(exc).__name__}: {text[0] if text else ''} "
                "(HYDRA_FULL_ERROR=1 shows the traceback)")
@@ -175,6 +207,23 @@ class FailedJob:
 
     def __str__(self) -> str:
         return f"job failed ({self.line})"
+
+
+class StoppedJob(FailedJob):
+    """What a sweep job stopped by a signal returns (its checkpoint written, or nothing when it never began)."""
+
+    def __str__(self) -> str:
+        return f"job stopped ({self.line})"
+
+
+def _record_job_stop(exc: StopRequested) -> StoppedJob:
+    """stopped.txt in the job's directory (the index shows where it stopped) and one line naming the job."""
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    if exc.checkpoint is not None:
+        with contextlib.suppress(OSError):
+            (run_dir / STOP_FILE).write_text(f"{exc}\n")
+    print(f"{exc} [job {HydraConfig.get().job.num}]", file=sys.stderr, flush=True)
+    return StoppedJob(str(exc))
 
 
 def _record_job_failure(cfg: DictConfig, exc: BaseException) -> FailedJob:
@@ -214,29 +263,52 @@ def hydra_main(cfg: DictConfig) -> float | FailedJob:
             if isinstance(exc, SystemExit):
                 raise
             _exit_for(exc)
-    try:
-        return train(cfg)
-    except StopRequested:
-        raise  # a signal stops the whole sweep, as the user asked (SystemExit: submitit's requeue protocol)
-    except Exception as exc:
-        return _record_job_failure(cfg, exc)
+    # a signal stops the whole sweep: this job checkpoints, no other starts (SystemExit: submitit's requeue)
+    with JobGuard(Path(str(HydraConfig.get().sweep.dir))) as job:
+        before = job.stopped_before_start()
+        if before is not None:
+            return StoppedJob(f"not started: the sweep was stopped by {signal.Signals(before).name}")
+        try:
+            return train(cfg)
+        except StopRequested as exc:
+            stopped = _record_job_stop(exc)
+            if job.in_parent:
+                raise SweepStopped(exc.signum) from None  # the basic launcher: dispatch nothing more
+            if job.orphaned:  # the sweep's parent died: nobody reads a result
+                sys.stderr.flush()
+                os._exit(128 + exc.signum)
+            return stopped
+        except Exception as exc:
+            return _record_job_failure(cfg, exc)
 
 
 def cli() -> None:
     """Console entry for rl-train."""
     os.environ.setdefault(FULL_ERROR_VAR, "1" if os.environ.get("HYDRA_FULL_ERROR") == "1" else "0")
     os.environ["HYDRA_FULL_ERROR"] = "1"  # composition errors reach us instead of Hydra's multi-line report
+    signals.reset()
+    stop = GracefulStop().install()  # from the first moment: a signal only sets a flag
     try:
-        hydra_main()
-    except SystemExit:
-        raise
-    except BaseException as exc:
-        _exit_for(exc)
-    summary = callbacks.take_sweep_summary()
-    if summary is not None:
-        print(summary.text(), flush=True)
-        if summary.failed:
-            sys.exit(1)
+        try:
+            hydra_main()
+        except SystemExit:
+            raise
+        except SweepStopped:
+            pass
+        except BaseException as exc:
+            if signals.first_signal() is None or not callbacks.sweep_running():
+                _exit_for(exc)
+            # a stopped sweep whose launcher then failed (a job killed after the grace period): sum it up below
+        summary = callbacks.take_sweep_summary() or callbacks.stopped_sweep_summary()
+        if summary is not None:
+            print(summary.text(), flush=True)
+            if summary.signum is not None:
+                sys.exit(128 + summary.signum)
+            if summary.failed:
+                sys.exit(1)
+    finally:
+        callbacks.close_sweep_watcher()
+        stop.uninstall()
 
 
 if __name__ == "__main__":

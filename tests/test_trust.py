@@ -182,7 +182,8 @@ def test_cut_csv_keeps_complete_rows_up_to_the_step(tmp_path):
     path.write_text("step,x\n100,1\n200,2\n300,3\n400,4")
     assert cut_csv(path, 300) == 1 and path.read_text() == "step,x\n100,1\n200,2\n300,3\n"
     path.write_text("step,x\n100,1\n2x0,2\n300,3\n")
-    assert cut_csv(path, 300) == 2 and path.read_text() == "step,x\n100,1\n"  # cut at the first bad row
+    assert cut_csv(path, 300) == 1 and path.read_text() == "step,x\n100,1\n300,3\n"  # the bad row set aside
+    assert (tmp_path / "log.csv.damaged").read_text() == "2x0,2\n"
     path.write_text("step,x\n100,1\n200\n")
     assert cut_csv(path, 300) == 1 and path.read_text() == "step,x\n100,1\n"
 
@@ -290,7 +291,8 @@ def test_rl_eval_names_say_what_was_scored(finished_run, tmp_path):
     other = rl_eval(f"run={a}", f"checkpoint={b / 'checkpoints' / 'last.pt'}", "episodes=1")
     assert other.returncode == 0, other.stderr
     assert own_json.read_bytes() == own_bytes
-    scored = json.loads((a / "eval" / "B_last_step400_1ep_seed10007.json").read_text())
+    (named,) = (a / "eval").glob("B-*_last_step400_1ep_seed10007.json")  # B's name and a hash of its path
+    scored = json.loads(named.read_text())
     assert scored["checkpoint"] == str(b / "checkpoints" / "last.pt")
     older = rl_eval(f"run={a}", "checkpoint=checkpoints/step_0000000200.pt", "episodes=1")
     assert older.returncode == 0 and (a / "eval" / "step_0000000200_step200_1ep_seed10000.json").exists()
