@@ -1,12 +1,15 @@
 """Learning-phase steps/s of rl-train runs sharing this machine: one alone, 2 and 4 started together.
 
-Each variant is a set of environment variables for the runs; ``before`` turns rl_cli's thread defaults off
-(RL_CLI_THREAD_DEFAULTS=0, torch's own behaviour), ``after`` is what a user gets today. Variants alternate within
-each repetition so that host noise hits them alike; per-run medians over the log rows of the learning phase, then
-medians over repetitions, are printed with the fractions the goals are stated in.
+Each variant is a set of environment variables for the runs. Built in: ``shipped`` (no variables: what a user
+gets, the thread count following the load), ``spin2`` (two threads fixed, spinning: the fastest fixed setting
+alone), ``t1`` (one thread fixed: the robust fixed setting when shared) and ``passive`` (the previous default:
+two threads that sleep at once, numbers tied to the thread count). Variants alternate within each repetition so
+that host noise hits them alike; per-run medians over the log rows of the learning phase, then medians over
+repetitions, are printed with the fractions the goals are stated in (each against the best fixed setting).
 
-    python benchmarks/contention.py                      # before and after, 1, 2 and 4 runs, 2 repetitions
-    python benchmarks/contention.py --variant t1:OMP_NUM_THREADS=1 --variant passive:OMP_WAIT_POLICY=PASSIVE
+    python benchmarks/contention.py                      # shipped, spin2, t1; 1, 2 and 4 runs; 2 repetitions
+    python benchmarks/contention.py --variant shipped --variant passive --counts 1
+    python benchmarks/contention.py --variant s1000:OMP_NUM_THREADS=2,GOMP_SPINCOUNT=1000
 """
 
 from __future__ import annotations
@@ -23,8 +26,12 @@ from pathlib import Path
 
 RL_TRAIN = Path(sys.executable).parent / "rl-train"
 # the variables that decide how torch's threads wait; cleared so that the caller's shell does not leak in
-THREAD_VARS = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME", "RL_CLI_THREAD_DEFAULTS")
-BUILTIN = {"before": {"RL_CLI_THREAD_DEFAULTS": "0"}, "after": {}}
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME",
+               "MKL_CBWR", "RL_CLI_THREAD_DEFAULTS")
+BUILTIN = {"shipped": {}, "spin2": {"OMP_NUM_THREADS": "2", "OMP_WAIT_POLICY": "ACTIVE"},
+           "t1": {"OMP_NUM_THREADS": "1"},
+           "passive": {"RL_CLI_THREAD_DEFAULTS": "0", "OMP_WAIT_POLICY": "PASSIVE"}}
+FIXED = ("spin2", "t1")  # the fixed settings whose best, per count, the goals compare with
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, str]]:
@@ -34,7 +41,7 @@ def parse_variant(text: str) -> tuple[str, dict[str, str]]:
     label, _, assignments = text.partition(":")
     pairs = [a.split("=", 1) for a in assignments.split(",") if a]
     if not label or any(len(p) != 2 for p in pairs):
-        raise SystemExit(f"--variant {text!r}: expected before, after or label:VAR=VALUE[,VAR=VALUE]")
+        raise SystemExit(f"--variant {text!r}: expected {', '.join(BUILTIN)} or label:VAR=VALUE[,VAR=VALUE]")
     return label, dict(pairs)
 
 
@@ -72,9 +79,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=1000, help="learning_starts")
     parser.add_argument("--counts", default="1,2,4", help="how many runs share the machine, comma-separated")
     parser.add_argument("--reps", type=int, default=2)
-    parser.add_argument("--variant", action="append", help="before, after or label:VAR=VALUE,...; repeatable")
+    parser.add_argument("--variant", action="append", help="a built-in or label:VAR=VALUE,...; repeatable")
     args = parser.parse_args()
-    variants = dict(parse_variant(v) for v in (args.variant or ["before", "after"]))
+    variants = dict(parse_variant(v) for v in (args.variant or ["shipped", "spin2", "t1"]))
     counts = [int(c) for c in args.counts.split(",")]
     print(f"machine: {os.cpu_count()} cores; rl-train algo={args.algo} env={args.env}, {args.steps} learning steps "
           f"after {args.warmup} warm-up; variants: " + "; ".join(f"{k} {v or '(no variables)'}"
@@ -92,18 +99,17 @@ def main() -> None:
 
     lone = {label: statistics.median(statistics.median(r) for r in results[(label, 1)])
             for label in variants if (label, 1) in results}
-    reference = lone.get("before")
-    print("\nvariant  runs  each (median)  total  each/lone  total/lone" + ("  lone/before" if reference else ""))
+    print("\nvariant  runs  each (median)  total  each/lone  total/lone  total/best fixed")
     for (label, count), reps in results.items():
         each = statistics.median(v for r in reps for v in r)
         total = statistics.median(sum(r) for r in reps)
+        best = max((statistics.median(sum(r) for r in results[(f, count)]) for f in FIXED
+                    if (f, count) in results), default=None)
         line = f"{label:8} {count:4}  {each:13.0f}  {total:5.0f}"
-        if label in lone:
-            line += f"  {each / lone[label]:9.0%}  {total / lone[label]:10.0%}"
-        if reference and count == 1:
-            line += f"  {lone[label] / reference:11.0%}"
+        line += f"  {each / lone[label]:9.0%}  {total / lone[label]:10.0%}" if label in lone else " " * 23
+        if best:
+            line += f"  {total / best:16.0%}"
         print(line)
-
 
 if __name__ == "__main__":
     main()

@@ -5,6 +5,8 @@ and the libraries alternate A/B/A/B so that machine noise hits both alike; media
 times the GEMM floor (only the matrix products one TD3/DDPG update cannot avoid), the replay buffer's bytes per
 transition and resident memory for a 1M Humanoid-sized buffer, and rl_cli's scaling with batch, width and num_envs.
 rl_cli also runs with precision=bf16, at the default sizes and at 1024-1024 with batch 512 (against fp32 and SB3).
+The headline comes first: each library as shipped (no thread setting at all: rl_cli's count follows the load, SB3
+keeps torch's default), then the equal-settings comparison (both at --threads, under the same variables).
 
     python benchmarks/sps.py                # everything (needs the `bench` extra for SB3)
     python benchmarks/sps.py --quick        # fewer steps and repetitions
@@ -23,7 +25,12 @@ import sys
 import time
 from pathlib import Path
 
-import rl_cli.threads  # noqa: F401  (sets rl_cli's OpenMP wait policy in os.environ; both libraries' workers inherit it)
+# variables that change how torch's threads run; the caller's shell must not leak them into a measurement (rl_cli
+# is imported only where it runs: importing it sets its defaults, which SB3 as shipped must not get)
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME",
+               "MKL_CBWR", "RL_CLI_THREAD_DEFAULTS")
+# what rl_cli sets on import (rl_cli/threads.py DEFAULTS), given to both libraries in the equal-settings runs
+RL_CLI_DEFAULTS = {"MKL_CBWR": "AUTO,STRICT"}
 
 HERE = Path(__file__).resolve().parent
 ENV_ID = "Hopper-v5"
@@ -40,8 +47,10 @@ def _worker_rl_cli(args: argparse.Namespace) -> float:
     from rl_cli.schema import register_schemas
 
     register_schemas()
+    shipped = args.threads == 0  # as a user runs it: no threads= at all
     overrides = [
-        f"algo={args.algo}", "env=hopper", f"env.num_envs={args.num_envs}", f"threads={args.threads}",
+        f"algo={args.algo}", "env=hopper", f"env.num_envs={args.num_envs}",
+        *([] if shipped else [f"threads={args.threads}"]),
         f"learning_starts={args.warmup}", f"total_steps={args.warmup + args.steps}",
         f"algo.batch_size={args.batch}", f"network.hidden_sizes=[{args.hidden},{args.hidden}]",
         f"eval.every={10 * (args.warmup + args.steps)}", "eval.episodes=1", "log.progress=false",
@@ -52,7 +61,8 @@ def _worker_rl_cli(args: argparse.Namespace) -> float:
         cfg = compose(config_name="train", overrides=overrides)
     run_dir = Path(args.run_dir)
     components, settings = build(cfg, run_dir)
-    torch.set_num_threads(args.threads)
+    if not shipped:
+        torch.set_num_threads(args.threads)
     train_loop(components, settings)
     components.close()
     rows = (run_dir / "train.csv").read_text().splitlines()
@@ -72,7 +82,8 @@ def _worker_sb3(args: argparse.Namespace) -> float:
     from stable_baselines3 import DDPG, SAC, TD3
     from stable_baselines3.common.noise import NormalActionNoise
 
-    torch.set_num_threads(args.threads)
+    if args.threads:  # 0: as shipped, torch's default
+        torch.set_num_threads(args.threads)
     env = gym.make(ENV_ID)
     act_dim = env.action_space.shape[0]
     shared = {"learning_rate": 3e-4, "buffer_size": 1_000_000, "learning_starts": args.warmup,
@@ -168,6 +179,21 @@ def _runs(values: list[float]) -> str:
     return f"{statistics.median(values):.0f} (runs {', '.join(f'{v:.0f}' for v in values)})"
 
 
+def as_shipped(algo: str, params: dict, args: argparse.Namespace, tmp: Path) -> dict[str, list[float]]:
+    """The headline: rl_cli and SB3 each as a user gets them (no thread setting), alternating."""
+    ours, theirs = [], []
+    for rep in range(args.reps):
+        ours.append(measure("rl_cli", algo=algo, num_envs=1, run_dir=tmp / f"shipped_{algo}_{rep}",
+                            precision="fp32", **{**params, "threads": 0})[0])
+        if not args.skip_sb3:
+            theirs.append(measure("sb3", algo=algo, **{**params, "threads": 0})[0])
+    line = f"as shipped {algo}: rl_cli {_runs(ours)} steps/s"
+    if theirs:
+        line += f" | SB3 {_runs(theirs)} | ratio {statistics.median(ours) / statistics.median(theirs):.2f}x"
+    print(line, flush=True)
+    return {"rl_cli_shipped": ours, "sb3_shipped": theirs}
+
+
 def compare(algo: str, params: dict, args: argparse.Namespace, tmp: Path, label: str) -> dict[str, list[float]]:
     """rl_cli fp32, rl_cli bf16 and SB3 alternating (A/B/C per repetition); prints medians, ratios, GEMM floors."""
     variants = ["fp32"] + ([] if args.skip_bf16 else ["bf16"])
@@ -202,8 +228,11 @@ def measure(kind: str, **kw) -> tuple[float, dict]:
     cmd = [sys.executable, __file__, "--worker", kind]
     for key, value in kw.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
-    # both libraries under the same thread count and the OpenMP wait policy rl_cli set on import (rl_cli/threads.py)
-    env = {**os.environ, "OMP_NUM_THREADS": str(kw.get("threads", 2))}
+    # threads 0: as shipped, no thread variable at all; otherwise both libraries at that count under the variables
+    # rl_cli sets on import (rl_cli/threads.py), so that the settings are equal
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_VARS}
+    if kw.get("threads", 2):
+        env.update({"OMP_NUM_THREADS": str(kw.get("threads", 2)), **RL_CLI_DEFAULTS})
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if out.returncode != 0:
         raise RuntimeError(f"{kind} worker failed:\n{out.stderr[-3000:]}")
@@ -219,7 +248,7 @@ def main() -> None:
     parser.add_argument("--worker", choices=sorted(WORKERS))
     parser.add_argument("--algo", default="td3")
     parser.add_argument("--algos", default="td3,ddpg,sac", help="the algorithms to compare, in order")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2, help="the equal-settings comparison's thread count")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--warmup", type=int, default=1000)
     parser.add_argument("--batch", type=int, default=256)
@@ -251,6 +280,8 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} cores, threads={args.threads}, env={ENV_ID}, batch={args.batch}, "
           f"hidden={args.hidden}x2, 1 update/step, learning phase {args.steps} steps after {args.warmup} warm-up")
     results: dict[str, dict] = {}
+    for algo in args.algos.split(","):
+        results[f"{algo}_shipped"] = as_shipped(algo, common, args, tmp)
     for algo in args.algos.split(","):
         results[algo] = compare(algo, common, args, tmp, "")
     if not args.skip_bf16:

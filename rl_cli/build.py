@@ -28,6 +28,7 @@ from rl_cli.noise import ExplorationNoise
 from rl_cli.normalizer import ObsNormalizer
 from rl_cli.precision import has_native_bf16
 from rl_cli.schema import SAC_AGENT, TD3_AGENT, with_agent_target
+from rl_cli.threads import ThreadGovernor, counts_invariant, torch_default_threads, user_fixed_count
 
 ALLOWED_TARGET_PREFIX = "rl_cli."
 
@@ -58,6 +59,7 @@ class Components:
     warmup_rng: np.random.Generator
     logger: RunLogger
     checkpointer: Checkpointer
+    threads: ThreadGovernor
     video_env: gym.Env | None = None  # renders the first eval episode when eval.record_video is on
 
     def close(self) -> None:
@@ -201,6 +203,29 @@ def check_buffer_fits(capacity: int, obs_dim: int, act_dim: int) -> None:
                           f"observations, more than the {free / 2**30:.1f} GiB free: lower algo.buffer_size")
 
 
+def build_thread_governor(cfg: DictConfig, device: torch.device) -> ThreadGovernor:
+    """torch's thread count: the user's (or a launcher's share) when given, else one that follows the machine."""
+    fixed_by = thread_count_fixed_by(cfg, device)
+    governor = ThreadGovernor(cfg.threads or torch_default_threads(), fixed=fixed_by is not None)
+    if fixed_by is None and governor.sample is not None:
+        print(f"torch threads: {governor.describe()} (threads=N fixes the count)", flush=True)
+    return governor
+
+
+def thread_count_fixed_by(cfg: DictConfig, device: torch.device) -> str | None:
+    """What keeps the thread count fixed, if anything: the user's choice, or numbers that would change with it
+    (the defaults switched off, bf16's oneDNN kernels) or nothing to gain (a GPU run's CPU threads step envs)."""
+    if cfg.threads is not None:
+        return "threads="
+    if user_fixed_count() is not None:
+        return user_fixed_count()
+    if device.type != "cpu":
+        return f"device={device.type}"
+    if not counts_invariant(cfg.precision):
+        return "numbers that depend on the thread count"
+    return None
+
+
 def build_checkpointer(cfg: DictConfig, run_dir: Path) -> Checkpointer:
     return Checkpointer(run_dir, keep=cfg.checkpoint.keep, replay_buffer=cfg.checkpoint.replay_buffer)
 
@@ -212,8 +237,7 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     log is cut, and the logs continue from its step instead of starting empty.
     """
     device = resolve_device(cfg.device)
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
+    threads = build_thread_governor(cfg, device)
     if cfg.precision == "bf16" and not has_native_bf16(device):
         print(f"warning: precision=bf16: this {device.type.upper()} has no native bf16 matrix units (AMX, "
               "AVX512-BF16): they are emulated and slower than fp32", file=sys.stderr)
@@ -237,6 +261,7 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
         logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress, None if resume is None else resume.step,
                          metrics=type(agent).METRICS),
         checkpointer=build_checkpointer(cfg, run_dir),
+        threads=threads,
         video_env=make_render_env(env_cfg.id, kwargs, env_cfg.max_episode_steps, cfg.eval.video_size)
         if cfg.eval.record_video else None,
     )

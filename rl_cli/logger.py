@@ -25,7 +25,7 @@ from rl_cli.video import gif_bytes
 
 # train.csv: these columns, then the agent's own metrics (Agent.METRICS, in its order), then the timings
 TRAIN_HEAD = ("step", "updates", "episodes", "episode_return", "episode_length")
-TRAIN_TAIL = ("sps", "time_s")
+TRAIN_TAIL = ("threads", "sps", "time_s")
 # Config sections shown as columns in TensorBoard's HParams tab
 HPARAM_SECTIONS = ("algo", "noise", "network", "env", "seed", "total_steps", "learning_starts")
 EVAL_FIELDS = ("step", "episodes", "return_mean", "return_std", "return_min", "return_max", "length_mean")

@@ -234,13 +234,15 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
             sps = (state.step - log_step) / max(now - log_clock - paused, 1e-9)
             c.logger.log_train({"step": state.step, "updates": c.agent.updates,
                                 "episodes": state.episodes.episodes, **state.episodes.pop(), **metrics,
-                                **c.agent.exploration_metrics(state.step), "sps": sps, "time_s": now - started})
+                                **c.agent.exploration_metrics(state.step), "threads": c.threads.threads,
+                                "sps": sps, "time_s": now - started})
             log_clock, log_step, paused = now, state.step, 0.0
         if crossed(previous, state.step, s.eval_every):
             evaluate()
         if crossed(previous, state.step, s.checkpoint_every):
             save_checkpoint()
         c.logger.log_progress(state.step)
+        c.threads.poll()
         if stop is not None and stop.requested:
             path = save_checkpoint()
             c.logger.flush()

@@ -1,7 +1,8 @@
 """Actor and critic-ensemble networks.
 
-Every network returns float32, also where its matrix products ran in bf16 (precision.py): what follows them
-(tanh, log-probabilities, targets, losses) is computed in fp32. In fp32 the cast is a no-op.
+Under bf16 autocast (precision.py) the hidden layers' matrix products run in bf16 and the output layers in fp32,
+so every network returns float32 actions and Q-values computed from fp32 weights: what follows them (tanh,
+log-probabilities, targets, losses) is fp32 too. In fp32 none of this changes an operation.
 
 The critics are one module whose weights carry a leading ensemble dimension, so all n critics run as batched matrix
 products and train with one optimiser step. Each member is initialised exactly like an independent ``nn.Linear``.
@@ -30,8 +31,36 @@ ACTIVATIONS = {
 }
 
 
+def in_fp32(layer, *inputs: Tensor) -> Tensor:
+    """``layer(*inputs)`` in fp32 even under bf16 autocast: the output layers, whose results are the actions and
+    Q-values. They are tiny, and in bf16 a Q of ~350 has a step of 2 (8 significant bits): noise in every target."""
+    device = inputs[0].device.type
+    if not torch.is_autocast_enabled(device):
+        return layer(*inputs)
+    with torch.autocast(device, enabled=False):
+        return layer(*(x.float() for x in inputs))
+
+
 def _activation(name: str | Activation):
     return ACTIVATIONS[Activation(name)]
+
+
+class LayerNorm(nn.Module):
+    """nn.LayerNorm (same parameters and state dict) whose gradients have the same bits at any thread count.
+
+    torch's fused CPU kernel sums the weight and bias gradients over the batch in one partial sum per thread;
+    normalising without the affine part and then scaling and shifting leaves those sums to autograd's ordinary
+    reductions, which give each output element to one thread.
+    """
+
+    def __init__(self, features: int, eps: float = 1e-5):
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(features))
+        self.bias = nn.Parameter(torch.zeros(features))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.layer_norm(x, x.shape[-1:], eps=self.eps) * self.weight + self.bias
 
 
 def hidden_features(x: Tensor, hidden: nn.ModuleList, norms: nn.ModuleList | None, act_fn) -> Tensor:
@@ -52,12 +81,12 @@ class Actor(nn.Module):
         super().__init__()
         sizes = [obs_dim, *hidden_sizes]
         self.hidden = nn.ModuleList(nn.Linear(i, o) for i, o in itertools.pairwise(sizes))
-        self.norms = nn.ModuleList(nn.LayerNorm(o) for o in sizes[1:]) if layer_norm else None
+        self.norms = nn.ModuleList(LayerNorm(o) for o in sizes[1:]) if layer_norm else None
         self.out = nn.Linear(sizes[-1], act_dim)
         self.act_fn = _activation(activation)
 
     def forward(self, obs: Tensor) -> Tensor:
-        return torch.tanh(self.out(hidden_features(obs, self.hidden, self.norms, self.act_fn)).float())
+        return torch.tanh(in_fp32(self.out, hidden_features(obs, self.hidden, self.norms, self.act_fn)))
 
 
 class GaussianActor(nn.Module):
@@ -73,7 +102,7 @@ class GaussianActor(nn.Module):
         super().__init__()
         sizes = [obs_dim, *hidden_sizes]
         self.hidden = nn.ModuleList(nn.Linear(i, o) for i, o in itertools.pairwise(sizes))
-        self.norms = nn.ModuleList(nn.LayerNorm(o) for o in sizes[1:]) if layer_norm else None
+        self.norms = nn.ModuleList(LayerNorm(o) for o in sizes[1:]) if layer_norm else None
         self.out = nn.Linear(sizes[-1], 2 * act_dim)
         self.act_fn = _activation(activation)
         self.act_dim = act_dim
@@ -82,7 +111,7 @@ class GaussianActor(nn.Module):
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
         """(mean, log_std) of u, each [B, act_dim]."""
         x = hidden_features(obs, self.hidden, self.norms, self.act_fn)
-        mean, raw = self.out(x).float().split(self.act_dim, dim=-1)
+        mean, raw = in_fp32(self.out, x).split(self.act_dim, dim=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1.0)
         return mean, log_std
 
@@ -167,20 +196,19 @@ class CriticEnsemble(nn.Module):
             if self.norms is not None:
                 x = self.norms[i](x)
             x = self.act_fn(x)
-        return self.layers[-1](x).float()
+        return in_fp32(self.layers[-1], x)
 
     def forward_frozen(self, obs: Tensor, act: Tensor) -> Tensor:
         """All critics Q_i(obs, act), [n, B, 1], with their parameters detached: gradients reach the action only."""
         x = torch.cat([obs, act], dim=-1).expand(self.n_critics, -1, -1)
-        for i, layer in enumerate(self.layers):
+        for i, layer in enumerate(self.layers[:-1]):
             x = torch.baddbmm(layer.bias.detach(), x, layer.weight.detach())
-            if i == len(self.layers) - 1:
-                break
             if self.norms is not None:
                 norm = self.norms[i]
                 x = F.layer_norm(x, x.shape[-1:]) * norm.weight.detach() + norm.bias.detach()
             x = self.act_fn(x)
-        return x.float()
+        out = self.layers[-1]
+        return in_fp32(torch.baddbmm, out.bias.detach(), x, out.weight.detach())
 
     def q1_frozen(self, obs: Tensor, act: Tensor) -> Tensor:
         """Q_1(obs, act) with the critic's parameters detached: gradients flow to the action only.
@@ -188,12 +216,11 @@ class CriticEnsemble(nn.Module):
         The actor loss needs dQ_1/da but never the critics' own weight gradients, so skipping them saves work.
         """
         x = torch.cat([obs, act], dim=-1)
-        for i, layer in enumerate(self.layers):
+        for i, layer in enumerate(self.layers[:-1]):
             x = torch.addmm(layer.bias[0].detach(), x, layer.weight[0].detach())
-            if i == len(self.layers) - 1:
-                break
             if self.norms is not None:
                 norm = self.norms[i]
                 x = F.layer_norm(x, x.shape[-1:]) * norm.weight[0].detach() + norm.bias[0].detach()
             x = self.act_fn(x)
-        return x.float()
+        out = self.layers[-1]
+        return in_fp32(torch.addmm, out.bias[0].detach(), x, out.weight[0].detach())

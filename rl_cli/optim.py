@@ -42,6 +42,31 @@ def soft_update(target: Tensor, online: Tensor, tau: float) -> None:
     target.lerp_(online, tau)
 
 
+# gradient-norm rows: each is summed whole by one thread; their sums are few enough to add up serially
+NORM_ROW = 1024
+
+
+@torch.no_grad()
+def grad_norm(grad: Tensor) -> Tensor:
+    """The 2-norm of a flat gradient, with the same bits at any thread count.
+
+    torch's norm of one long tensor splits it between the threads and adds their partial sums, so the result
+    depends on the thread count. Here whole rows of NORM_ROW elements are summed (torch gives each output of a
+    row-wise reduction to one thread) and the row sums, fewer than torch's parallel grain, are added serially.
+    """
+    whole = grad.numel() - grad.numel() % NORM_ROW
+    squares = grad[:whole].view(-1, NORM_ROW).square().sum(dim=1)
+    return torch.cat([squares, grad[whole:].square().sum().reshape(1)]).sum().sqrt()
+
+
+@torch.no_grad()
+def clip_grad_norm(grad: Tensor, max_norm: float) -> Tensor:
+    """Scale ``grad`` in place so its norm is at most ``max_norm`` (torch.nn.utils.clip_grad_norm_'s rule)."""
+    norm = grad_norm(grad)
+    grad.mul_((max_norm / (norm + 1e-6)).clamp(max=1.0))
+    return norm
+
+
 class FlatAdam:
     """torch.optim.Adam (fused kernel) over a module's flattened parameters, with optional gradient clipping."""
 
@@ -57,7 +82,7 @@ class FlatAdam:
         grad.zero_()
         loss.backward()
         if self.grad_clip_norm is not None:
-            nn.utils.clip_grad_norm_([self.params], self.grad_clip_norm)
+            clip_grad_norm(grad, self.grad_clip_norm)
         self.optimizer.step()
 
     def state_dict(self) -> dict[str, Any]:

@@ -1,33 +1,47 @@
-"""How torch's CPU threads wait for work, chosen before torch loads, so that runs sharing a machine do not collapse.
+"""torch's CPU threads: numbers that do not depend on how many there are, and a count that follows the machine.
 
-torch's OpenMP runtime (libgomp) lets an idle thread spin for a while before it sleeps. A lone run gains a little
-from that; two runs on the same cores spin while each other's threads hold the cores, and both collapse (measured
-on a 2-core machine, TD3 on Hopper: 5-33 steps/s each against ~170 alone). With OMP_WAIT_POLICY=PASSIVE an idle
-thread sleeps at once: a pair runs at ~97 steps/s each. benchmarks/contention.py measures it; RESULTS.md has the
-figures, including what a lone run pays.
+Two facts decide speed on a small machine. A lone run is fastest with all cores and threads that spin while they
+wait for the next matrix product; two runs whose threads spin on the same cores collapse (measured on a 2-core
+machine, TD3 on Hopper: ~37 steps/s each against ~180 alone), while one thread each keeps ~130. No fixed setting
+wins both, so by default a run follows the machine: ``ThreadGovernor`` samples, about once a second, how much CPU
+other processes take, and steps down to fewer threads while they need the cores (one thread has no parallel
+region, so nothing of it spins) and back up when they go. benchmarks/contention.py measures it.
 
-libgomp reads the variable once, when torch loads it, so rl_cli sets it on import (rl_cli/__init__.py), before any
-of its modules imports torch; child processes (sweep jobs) inherit it. The thread count is not changed: it decides
-the order of floating-point sums, and so the numbers a run produces.
+That is only allowed because the thread count no longer changes a number: ``MKL_CBWR=AUTO,STRICT`` (MKL's
+conditional numerical reproducibility), set on import before torch loads MKL, makes every matrix product give the
+same bits at any thread count, and the few reductions whose split depends on the thread count (gradient norms)
+are computed row by row (rl_cli/optim.py). tests/test_threads.py checks eval.csv bytes and train.csv losses at 1,
+2 and 3 threads with every switch, and across a change of thread count mid-run.
+
+A user's choice always wins: ``threads=N``, ``OMP_NUM_THREADS`` or ``MKL_NUM_THREADS`` fix the count, their own
+``MKL_CBWR`` is kept, and their wait-policy variables are never touched. ``RL_CLI_THREAD_DEFAULTS=0`` turns off
+what rl_cli sets on import (torch's own behaviour; the run's numbers then depend on the thread count again).
 """
 
 from __future__ import annotations
 
+import math
 import os
-from collections.abc import Mapping, MutableMapping
+import time
+from collections.abc import Callable, Mapping, MutableMapping
 
-# a user who sets any of these has chosen how threads wait; rl_cli leaves the choice alone
-WAIT_VARS = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
-# RL_CLI_THREAD_DEFAULTS=0 turns the defaults off (torch's own behaviour; benchmarks/contention.py's "before")
+# RL_CLI_THREAD_DEFAULTS=0 turns the import-time defaults off (torch's behaviour, benchmarks' "before")
 SWITCH = "RL_CLI_THREAD_DEFAULTS"
-DEFAULTS = {"OMP_WAIT_POLICY": "PASSIVE"}
+# matrix products give the same bits at every thread count (MKL reads this once, when torch loads it)
+DEFAULTS = {"MKL_CBWR": "AUTO,STRICT"}
+# a user who sets one of these has fixed the thread count; the governor leaves it alone
+COUNT_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+# seconds between two looks at the machine's load
+INTERVAL_S = 1.0
+# another process using more than this share of a core (beyond whole free cores) takes a thread away from us
+GIVE_WAY = 0.25
 
 
 def thread_defaults(environ: Mapping[str, str]) -> dict[str, str]:
-    """The variables rl_cli adds to ``environ``: none where the user chose a wait policy or turned them off."""
-    if environ.get(SWITCH, "1") == "0" or any(name in environ for name in WAIT_VARS):
+    """The variables rl_cli adds to ``environ``: those the user has not set, none when switched off."""
+    if environ.get(SWITCH, "1") == "0":
         return {}
-    return dict(DEFAULTS)
+    return {name: value for name, value in DEFAULTS.items() if name not in environ}
 
 
 def apply_thread_defaults(environ: MutableMapping[str, str] = os.environ) -> dict[str, str]:
@@ -35,3 +49,91 @@ def apply_thread_defaults(environ: MutableMapping[str, str] = os.environ) -> dic
     chosen = thread_defaults(environ)
     environ.update(chosen)
     return chosen
+
+
+def user_fixed_count(environ: Mapping[str, str] = os.environ) -> str | None:
+    """The variable by which the user fixed torch's thread count, if any."""
+    return next((name for name in COUNT_VARS if environ.get(name)), None)
+
+
+def counts_invariant(precision: str = "fp32", environ: Mapping[str, str] = os.environ) -> bool:
+    """Whether a run's numbers are the same at any thread count: MKL in strict CNR mode, fp32 matrix products
+    (bf16 ones run in oneDNN, which MKL_CBWR does not govern)."""
+    return "STRICT" in environ.get("MKL_CBWR", "").upper() and precision == "fp32"
+
+
+_TORCH_DEFAULT: list[int] = []
+
+
+def torch_default_threads() -> int:
+    """torch's own thread count in this process, read before anything here changed it."""
+    if not _TORCH_DEFAULT:
+        import torch
+
+        _TORCH_DEFAULT.append(torch.get_num_threads())
+    return _TORCH_DEFAULT[0]
+
+
+def _machine_busy_s() -> float:
+    """CPU seconds all processes have used since boot (user, nice, system, irq, softirq over all cores)."""
+    with open("/proc/stat") as handle:
+        fields = handle.readline().split()[1:8]
+    user, nice, system, _idle, _iowait, irq, softirq = map(int, fields)
+    return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
+
+
+def load_sampler() -> Callable[[], tuple[float, float, float]] | None:
+    """A function giving (wall s, machine CPU s, this process's CPU s), or None where /proc/stat is missing."""
+    try:
+        _machine_busy_s()
+    except (OSError, ValueError):
+        return None
+    return lambda: (time.monotonic(), _machine_busy_s(), time.process_time())
+
+
+def threads_for_load(others: float, cores: int, most: int) -> int:
+    """Threads to use while other processes take ``others`` cores: the free cores, at least one, at most ``most``."""
+    return max(1, min(most, math.floor(cores - others + GIVE_WAY)))
+
+
+class ThreadGovernor:
+    """Sets torch's thread count from the machine's load, between ``1`` and ``most``; ``poll`` once per env step.
+
+    It steps down as soon as one look shows other processes need the cores, and up only after two looks agree,
+    so a brief burst elsewhere does not make it flap. ``fixed`` (a count the user or a launcher chose) never moves.
+    """
+
+    def __init__(self, most: int, fixed: bool = False, cores: int | None = None,
+                 sample: Callable[[], tuple[float, float, float]] | None = None,
+                 set_threads: Callable[[int], None] | None = None, interval_s: float = INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic):
+        import torch
+
+        self.most, self.fixed, self.interval_s, self.clock = most, fixed, interval_s, clock
+        self.cores = cores or os.cpu_count() or 1
+        self.sample = None if fixed else (sample if sample is not None else load_sampler())
+        self.set_threads = set_threads or torch.set_num_threads
+        self.threads = most
+        self.set_threads(most)
+        self.last = self.sample() if self.sample is not None else None
+        self.rising = 0  # consecutive looks that asked for more threads
+
+    def poll(self) -> int:
+        """Look at the load if a look is due and move the thread count; returns the count now in use."""
+        if self.sample is None or self.clock() - self.last[0] < self.interval_s:
+            return self.threads
+        now = self.sample()
+        elapsed = now[0] - self.last[0]
+        others = max(0.0, (now[1] - self.last[1]) - (now[2] - self.last[2])) / elapsed
+        self.last = now
+        wanted = threads_for_load(others, self.cores, self.most)
+        self.rising = self.rising + 1 if wanted > self.threads else 0
+        if wanted < self.threads or self.rising >= 2:
+            self.threads, self.rising = wanted, 0
+            self.set_threads(wanted)
+        return self.threads
+
+    def describe(self) -> str:
+        if self.sample is None:
+            return f"{self.threads}"
+        return f"1-{self.most}, following the machine's load"

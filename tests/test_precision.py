@@ -30,29 +30,50 @@ def batch(seed: int = 1) -> Batch:
                  terminated=(torch.rand(B, generator=g) < 0.2).float())
 
 
-def linear_output_dtypes(agent) -> list[torch.dtype]:
-    """Record the dtype of every linear layer's output during what follows (hooks on actor and critic layers)."""
-    seen: list[torch.dtype] = []
-    layers = [*agent.actor.hidden, agent.actor.out, *agent.critic.layers]
-    for layer in layers:
-        layer.register_forward_hook(lambda _m, _i, out: seen.append(out.dtype))
-    return seen
+def linear_output_dtypes(agent) -> tuple[list[torch.dtype], list[torch.dtype]]:
+    """The dtypes of the hidden and of the output linear layers' results during what follows (forward hooks)."""
+    hidden: list[torch.dtype] = []
+    output: list[torch.dtype] = []
+    for layer in [*agent.actor.hidden, *agent.critic.layers[:-1]]:
+        layer.register_forward_hook(lambda _m, _i, out: hidden.append(out.dtype))
+    for layer in [agent.actor.out, agent.critic.layers[-1]]:
+        layer.register_forward_hook(lambda _m, _i, out: output.append(out.dtype))
+    return hidden, output
 
 
 @pytest.mark.parametrize("algo", ["td3", "sac", "ddpg"])
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_update_matmuls_follow_precision_and_everything_else_is_fp32(algo, precision):
     agent = agent_for(algo, precision)
-    seen = linear_output_dtypes(agent)
+    hidden, output = linear_output_dtypes(agent)
     for _ in range(2):  # TD3's actor step comes on the second update
         metrics = agent.update(batch())
     expected = torch.bfloat16 if precision == "bf16" else torch.float32
-    assert seen and set(seen) == {expected}
+    assert hidden and set(hidden) == {expected}
+    assert output and set(output) == {torch.float32}  # the output layers run in fp32 under bf16 too
     assert all(value.dtype == torch.float32 for value in metrics.values()), metrics
     for opt in [agent.actor_opt, agent.critic_opt]:
         assert opt.params.dtype == torch.float32 and opt.params.grad.dtype == torch.float32
         state = opt.optimizer.state[opt.params]
         assert state["exp_avg"].dtype == torch.float32 and state["exp_avg_sq"].dtype == torch.float32
+
+
+@pytest.mark.parametrize("path", ["forward", "forward_frozen", "q1_frozen"])
+def test_bf16_q_values_keep_fp32_resolution(path):
+    """Q near 350 (as on HalfCheetah): bf16 output layers gave ~30 distinct values for 8192 inputs (a step of 2);
+    with the output layer in fp32 nearly every input gets its own value, within bf16's error of the fp32 one."""
+    fp32, bf16 = agent_for("td3", "fp32"), agent_for("td3", "bf16")
+    with torch.no_grad():
+        fp32.critic.layers[-1].bias.fill_(350.0)
+    bf16.critic.load_state_dict(fp32.critic.state_dict())
+    g = torch.Generator().manual_seed(3)
+    obs, act = torch.randn(8192, OBS, generator=g), torch.rand(8192, ACT, generator=g) * 2 - 1
+    q32 = getattr(fp32.critic, path)(obs, act)
+    with torch.no_grad(), bf16.matmuls():
+        q16 = getattr(bf16.critic, path)(obs, act)
+    assert q16.dtype == torch.float32
+    assert q16.unique().numel() > 4000, q16.unique().numel()
+    assert torch.allclose(q16, q32, atol=0.05)
 
 
 @pytest.mark.parametrize("algo", ["td3", "sac"])
@@ -100,10 +121,10 @@ def test_bf16_is_close_to_fp32_but_not_equal():
 
 def test_acting_stays_fp32_under_bf16():
     agent = agent_for("sac", "bf16")
-    seen = linear_output_dtypes(agent)
+    hidden, output = linear_output_dtypes(agent)
     agent.act(torch.randn(1, OBS))
     agent.explore(torch.randn(1, OBS).numpy(), step=0)
-    assert seen and set(seen) == {torch.float32}
+    assert hidden and output and set(hidden + output) == {torch.float32}
 
 
 def test_bf16_on_a_cpu_without_bf16_units_says_so_in_one_line(tmp_path, monkeypatch):

@@ -23,7 +23,7 @@ def test_sac_smoke_run_logs_its_own_metrics(tmp_path):
     assert math.isfinite(result)
     header = (tmp_path / "train.csv").read_text().splitlines()[0].split(",")
     assert header == ["step", "updates", "episodes", "episode_return", "episode_length", "critic_loss", "actor_loss",
-                      "q_mean", "target_q_mean", "alpha", "alpha_loss", "entropy", "sps", "time_s"]
+                      "q_mean", "target_q_mean", "alpha", "alpha_loss", "entropy", "threads", "sps", "time_s"]
     last = dict(zip(header, (tmp_path / "train.csv").read_text().splitlines()[-1].split(","), strict=True))
     assert 0 < float(last["alpha"]) < 1.0  # learned down from 1.0 over 200 updates
     ckpt = load(tmp_path / "checkpoints" / "last.pt")

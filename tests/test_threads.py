@@ -1,70 +1,238 @@
-"""The OpenMP wait policy rl_cli chooses before torch loads (rl_cli/threads.py), and that the user's choice wins."""
+"""Thread counts (rl_cli/threads.py): numbers that do not depend on them, and a default count that follows the load.
+
+The invariance cases are real runs on Pendulum with 256-256 networks (large enough for MKL to split the matrix
+products between threads): eval.csv's bytes and train.csv's losses must be the same at 1, 2 and 3 threads, with
+every switch, across a resume at another count, and when the count changes in the middle of a run.
+"""
 
 from __future__ import annotations
 
+import csv
+import itertools
 import os
 import subprocess
 import sys
+import time
+from pathlib import Path
 
-from rl_cli.threads import DEFAULTS, SWITCH, WAIT_VARS, apply_thread_defaults, thread_defaults
-
-# What an idle OpenMP worker does for half a second after a parallel matrix product, seen as the process's CPU
-# time: a spinning worker burns about a core, a sleeping one nothing. Imports rl_cli first, as every entry point does.
-IDLE_CPU_PROBE = """
-import os, time
-import rl_cli
+import pytest
 import torch
-torch.set_num_threads(2)
-x = torch.randn(512, 512)
-for _ in range(20):
-    x @ x
-cpu0, wall0 = time.process_time(), time.perf_counter()
-time.sleep(0.5)
-print(os.environ.get("OMP_WAIT_POLICY"), (time.process_time() - cpu0) / (time.perf_counter() - wall0))
-"""
+
+from rl_cli.threads import (
+    DEFAULTS,
+    SWITCH,
+    ThreadGovernor,
+    apply_thread_defaults,
+    counts_invariant,
+    thread_defaults,
+    threads_for_load,
+    user_fixed_count,
+)
+
+from .conftest import RL_TRAIN, compose_cfg, train_cli
+
+SHORT = ["env=pendulum", "total_steps=800", "learning_starts=300", "eval.every=400", "eval.episodes=2",
+         "log.every=100", "checkpoint.every=400", "log.progress=false"]
+SWITCHES = {
+    "td3": ["algo=td3"],
+    "ddpg": ["algo=ddpg"],
+    "sac": ["algo=sac"],
+    "td3-layernorm-clip-norm-scale": ["algo=td3", "network.layer_norm=true", "algo.grad_clip_norm=0.5",
+                                      "algo.obs_norm=true", "algo.reward_scale=0.1"],
+    "sac-layernorm-clip-utd2-envs2": ["algo=sac", "network.layer_norm=true", "algo.grad_clip_norm=0.5",
+                                      "algo.utd=2", "env.num_envs=2", "algo.obs_norm=true"],
+    "ddpg-envs3-norm-scale": ["algo=ddpg", "env.num_envs=3", "algo.obs_norm=true", "algo.reward_scale=3.0"],
+}
+FAST = {"td3", "sac-layernorm-clip-utd2-envs2"}
 
 
-def _probe(extra: dict[str, str]) -> tuple[str, float]:
-    env = {k: v for k, v in os.environ.items() if k not in (*WAIT_VARS, SWITCH)}
-    out = subprocess.run([sys.executable, "-c", IDLE_CPU_PROBE], env={**env, **extra}, capture_output=True,
-                         text=True, timeout=120, check=True)
-    policy, busy = out.stdout.split()
-    return policy, float(busy)
+def losses(path: Path) -> list[dict[str, str]]:
+    """train.csv rows without the columns that may differ between equal runs (thread count and timings)."""
+    with open(path, newline="") as handle:
+        return [{k: v for k, v in row.items() if k not in ("threads", "sps", "time_s")}
+                for row in csv.DictReader(handle)]
+
+
+def run(run_dir: Path, *args: str) -> Path:
+    result = train_cli(*SHORT, *args, f"hydra.run.dir={run_dir}")
+    assert result.returncode == 0, result.stderr[-2000:]
+    return run_dir
+
+
+def thread_column(run_dir: Path) -> list[int]:
+    with open(run_dir / "train.csv", newline="") as handle:
+        return [int(row["threads"]) for row in csv.DictReader(handle)]
+
+
+# ---------------------------------------------------------------- what is set on import, and who decides
 
 
 def test_defaults_apply_only_where_the_user_chose_nothing():
-    assert thread_defaults({}) == {"OMP_WAIT_POLICY": "PASSIVE"}
-    assert thread_defaults({"OMP_NUM_THREADS": "4"}) == DEFAULTS  # a thread count is not a wait policy
-    for name in WAIT_VARS:
-        assert thread_defaults({name: "1"}) == {}, name
+    assert thread_defaults({}) == {"MKL_CBWR": "AUTO,STRICT"} == DEFAULTS
+    assert thread_defaults({"MKL_CBWR": "COMPATIBLE"}) == {}
+    assert thread_defaults({"OMP_NUM_THREADS": "4", "OMP_WAIT_POLICY": "ACTIVE"}) == DEFAULTS
     assert thread_defaults({SWITCH: "0"}) == {}
-    assert thread_defaults({SWITCH: "1"}) == DEFAULTS
-
-
-def test_apply_keeps_the_users_value():
-    environ = {"OMP_WAIT_POLICY": "ACTIVE"}
-    assert apply_thread_defaults(environ) == {}
-    assert environ == {"OMP_WAIT_POLICY": "ACTIVE"}
-    environ = {}
+    environ = {"OMP_WAIT_POLICY": "PASSIVE"}
     apply_thread_defaults(environ)
-    assert environ == {"OMP_WAIT_POLICY": "PASSIVE"}
+    assert environ == {"OMP_WAIT_POLICY": "PASSIVE", "MKL_CBWR": "AUTO,STRICT"}  # a wait policy is never touched
 
 
-def test_importing_rl_cli_makes_idle_torch_threads_sleep():
-    """The policy reaches libgomp (set before torch loads): after a parallel product the process idles at ~0 CPU."""
-    policy, busy = _probe({})
-    assert policy == "PASSIVE"
-    assert busy < 0.1, f"idle process used {busy:.0%} of a core"
+def test_importing_rl_cli_sets_strict_mkl_before_torch_loads():
+    env = {k: v for k, v in os.environ.items() if k not in ("MKL_CBWR", SWITCH)}
+    probe = "import os, rl_cli, torch; print(os.environ['MKL_CBWR'], torch.backends.mkl.is_available())"
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["AUTO,STRICT", "True"]
 
 
-def test_the_users_policy_wins_over_the_default():
-    """OMP_WAIT_POLICY=ACTIVE from the user: the worker spins through the sleep (a whole core on a quiet machine,
-    about half of one beside other work)."""
-    policy, busy = _probe({"OMP_WAIT_POLICY": "ACTIVE"})
-    assert policy == "ACTIVE"
-    assert busy > 0.2, f"a spinning worker should keep a core busy, saw {busy:.0%}"
+def test_only_strict_fp32_runs_may_change_their_thread_count():
+    assert counts_invariant("fp32", {"MKL_CBWR": "AUTO,STRICT"})
+    assert not counts_invariant("bf16", {"MKL_CBWR": "AUTO,STRICT"})
+    assert not counts_invariant("fp32", {"MKL_CBWR": "AUTO"})
+    assert not counts_invariant("fp32", {})
+    assert user_fixed_count({"OMP_NUM_THREADS": "3"}) == "OMP_NUM_THREADS"
+    assert user_fixed_count({"MKL_NUM_THREADS": "1"}) == "MKL_NUM_THREADS"
+    assert user_fixed_count({}) is None
 
 
-def test_the_switch_leaves_torchs_behaviour():
-    policy, _ = _probe({SWITCH: "0"})
-    assert policy == "None"
+def test_the_users_choice_fixes_the_count(monkeypatch):
+    from rl_cli.build import thread_count_fixed_by
+
+    cpu = torch.device("cpu")
+    assert thread_count_fixed_by(compose_cfg(["threads=2"]), cpu) == "threads="
+    assert thread_count_fixed_by(compose_cfg(["precision=bf16"]), cpu) is not None
+    assert thread_count_fixed_by(compose_cfg([]), torch.device("cuda")) == "device=cuda"
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    assert thread_count_fixed_by(compose_cfg([]), cpu) is None
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert thread_count_fixed_by(compose_cfg([]), cpu) == "OMP_NUM_THREADS"
+
+
+# ---------------------------------------------------------------- the governor's rule
+
+
+@pytest.mark.parametrize(("others", "cores", "most", "expected"), [
+    (0.0, 2, 2, 2), (0.2, 2, 2, 2), (0.3, 2, 2, 1), (1.0, 2, 2, 1), (2.5, 2, 2, 1),
+    (0.0, 4, 2, 2), (1.0, 4, 4, 3), (1.9, 4, 4, 2), (0.0, 2, 1, 1),
+])
+def test_threads_for_load_leaves_the_cores_other_processes_use(others, cores, most, expected):
+    assert threads_for_load(others, cores, most) == expected
+
+
+class ScriptedLoad:
+    """(wall, machine CPU, own CPU) samples one second apart in which other processes use the scripted cores."""
+
+    def __init__(self, others: list[float]):
+        self.others = iter(others)
+        self.wall = self.machine = 0.0
+
+    def __call__(self) -> tuple[float, float, float]:
+        sample = (self.wall, self.machine, 0.0)
+        self.wall += 1.0
+        self.machine += next(self.others, 0.0)
+        return sample
+
+
+def test_the_governor_steps_down_at_once_and_up_after_two_looks():
+    counts: list[int] = []
+    load = ScriptedLoad([0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0])
+    governor = ThreadGovernor(2, cores=2, sample=load, set_threads=counts.append, clock=lambda: load.wall)
+    seen = [governor.poll() for _ in range(9)]
+    # looks see others at: 0 | 1 -> down | 1 | 0 (one look) | 0 -> up | 0 | 1 -> down | 0 | 1
+    assert seen == [2, 1, 1, 1, 2, 2, 1, 1, 1]
+    assert counts == [2, 1, 2, 1]
+
+
+def test_a_fixed_governor_never_moves():
+    counts: list[int] = []
+    governor = ThreadGovernor(3, fixed=True, set_threads=counts.append)
+    assert [governor.poll() for _ in range(5)] == [3] * 5 and counts == [3]
+
+
+def test_the_governor_looks_only_when_a_look_is_due():
+    looks = []
+
+    def sample() -> tuple[float, float, float]:
+        looks.append(1)
+        return (0.0, 0.0, 0.0)
+
+    governor = ThreadGovernor(2, cores=2, sample=sample, set_threads=lambda n: None, clock=lambda: 0.5)
+    for _ in range(1000):
+        governor.poll()
+    assert len(looks) == 1  # the first sample only: half a second has not passed
+
+
+# ---------------------------------------------------------------- numbers at any thread count (real runs)
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n in FAST else pytest.mark.slow) for n in SWITCHES])
+def test_same_numbers_at_one_two_and_three_threads(name, tmp_path):
+    runs = [run(tmp_path / f"t{t}", *SWITCHES[name], f"threads={t}") for t in (1, 2, 3)]
+    reference = (runs[0] / "eval.csv").read_bytes()
+    assert len(reference.splitlines()) == 3  # header, steps 400 and 800
+    for other in runs[1:]:
+        assert (other / "eval.csv").read_bytes() == reference, other.name
+        assert losses(other / "train.csv") == losses(runs[0] / "train.csv"), other.name
+    assert thread_column(runs[2])[0] == 3
+
+
+def test_a_resume_at_another_thread_count_continues_the_same_run(tmp_path):
+    whole = run(tmp_path / "whole", "algo=sac", "threads=1")
+    first = tmp_path / "whole" / "checkpoints"
+    step_400 = next(p for p in first.glob("step_*400.pt"))
+    resumed = run(tmp_path / "resumed", "algo=sac", "threads=3", f"resume={step_400}")
+    assert (resumed / "eval.csv").read_bytes() == (whole / "eval.csv").read_bytes()
+    assert losses(resumed / "train.csv") == losses(whole / "train.csv")
+
+
+def test_a_run_whose_thread_count_changes_midway_gives_the_same_numbers(tmp_path):
+    """A governor scripted to move between 1, 2 and 3 threads on every look (as a changing load would make it)."""
+    from rl_cli.build import build
+    from rl_cli.loop import train_loop
+
+    fixed = run(tmp_path / "fixed", "algo=td3", "threads=2", "network.layer_norm=true", "algo.grad_clip_norm=0.5")
+    cfg = compose_cfg([*SHORT, "algo=td3", "network.layer_norm=true", "algo.grad_clip_norm=0.5"])
+    moving = tmp_path / "moving"
+    moving.mkdir()
+    components, settings = build(cfg, moving)
+    counts: list[int] = []
+    # others 2 -> 1 thread, then 0 twice -> 3, then 1 -> 2 (on a 3-core machine), over and over
+    load = ScriptedLoad(list(itertools.chain.from_iterable(itertools.repeat([2.0, 0.0, 0.0, 1.0], 400))))
+
+    def set_threads(n: int) -> None:
+        counts.append(n)
+        torch.set_num_threads(n)
+
+    steps = itertools.count()
+    components.threads = ThreadGovernor(3, cores=3, sample=load, set_threads=set_threads, interval_s=1.0,
+                                        clock=lambda: next(steps) / 4)  # a look every fourth env step
+    try:
+        train_loop(components, settings)
+    finally:
+        components.close()
+    assert {1, 2, 3} <= set(counts[1:]) and len(counts) > 50
+    assert (moving / "eval.csv").read_bytes() == (fixed / "eval.csv").read_bytes()
+    assert losses(moving / "train.csv") == losses(fixed / "train.csv")
+
+
+@pytest.mark.slow
+def test_the_default_steps_down_while_other_processes_load_the_cores(tmp_path):
+    """rl-train with no thread setting beside two busy processes: it gives way to one thread, and its numbers
+    are those of a fixed one-thread run."""
+    cores = os.cpu_count() or 1
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(cores)]
+    try:
+        time.sleep(0.5)
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "HYDRA_FULL_ERROR", "MKL_CBWR", SWITCH)}
+        out = subprocess.run([str(RL_TRAIN), *SHORT, "algo=td3", f"hydra.run.dir={tmp_path / 'shared'}"],
+                             env=env, capture_output=True, text=True, timeout=600)
+    finally:
+        for burner in burners:
+            burner.kill()
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "following the machine's load" in out.stdout
+    if cores > 1:
+        assert 1 in thread_column(tmp_path / "shared"), thread_column(tmp_path / "shared")
+    alone = run(tmp_path / "one", "algo=td3", "threads=1")
+    assert (tmp_path / "shared" / "eval.csv").read_bytes() == (alone / "eval.csv").read_bytes()
