@@ -104,6 +104,8 @@ class GracefulStop:
     def chained_handler(self) -> Callable[[int, FrameType | None], Any] | None:
         """The handler that was there before ours for the received signal, if it is a Python callable."""
         previous = self.previous.get(self.signum) if self.signum is not None else None
+        while isinstance(getattr(previous, "__self__", None), GracefulStop):  # an outer one of ours: look past it
+            previous = previous.__self__.previous.get(self.signum)
         if callable(previous) and previous not in (signal.default_int_handler,):
             return previous
         return None

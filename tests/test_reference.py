@@ -70,9 +70,10 @@ def test_a_checkpoint_from_before_the_redesign_resumes_and_evaluates(algo, tmp_p
 
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg"])
-def test_without_rl_clis_thread_defaults_the_first_recording_is_reproduced(algo, tmp_path):
+def test_without_rl_clis_thread_defaults_the_first_recording_is_reproduced(algo, tmp_path, monkeypatch):
     """RL_CLI_THREAD_DEFAULTS=0 (no MKL_CBWR) at one thread gives the numbers of the code before it, byte for byte:
     the way to reproduce records made before (the MuJoCo benchmark's TD3/DDPG runs among them)."""
+    monkeypatch.delenv("MKL_CBWR", raising=False)  # this process's import of rl_cli set it; the child must not get it
     result = run_cli(command(algo, tmp_path / "run"), cwd=tmp_path, env={"RL_CLI_THREAD_DEFAULTS": "0"})
     assert result.returncode == 0, result.stderr[-2000:]
     first = (REFERENCE / algo / "pre_redesign" / "eval.csv").read_bytes()
