@@ -79,6 +79,17 @@ def restore_torch_threads():
     torch.set_num_threads(threads)
 
 
+@pytest.fixture(autouse=True)
+def forget_signals():
+    """rl_cli.signals remembers the first SIGTERM/SIGINT of its process (a sweep's later jobs must not start):
+    a test that sends one must not stop the in-process runs of the tests after it."""
+    from rl_cli import signals
+
+    signals.reset()
+    yield
+    signals.reset()
+
+
 def train_cli(*args: str) -> CliResult:
     """rl-train's console entry, in this process."""
     from rl_cli.train import cli
