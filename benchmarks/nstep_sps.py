@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import rl_cli.threads  # noqa: F401  (sets rl_cli's OpenMP wait policy in os.environ; the workers inherit it)
+import rl_cli.threads  # noqa: F401  (sets rl_cli's thread defaults, MKL_CBWR, in os.environ; the workers inherit them)
 
 N_STEPS = (1, 3)
 
