@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import os
 import platform
@@ -58,6 +59,13 @@ ALGO_COLUMNS = ("ddpg", "td3", "sac")
 TABLE_START, TABLE_END = "<!-- mujoco-table:start -->", "<!-- mujoco-table:end -->"
 
 
+@functools.cache
+def env_id(env: str) -> str:
+    """The gymnasium id of a conf/env option (read once per option)."""
+    text = (REPO / "conf" / "env" / f"{env}.yaml").read_text()
+    return re.search(r"^id:\s*(\S+)", text, re.M).group(1)
+
+
 @dataclass(frozen=True)
 class Cell:
     """One queued run: ``name`` labels its record (the algorithm, or a variant such as td3-nstep3)."""
@@ -71,8 +79,7 @@ class Cell:
 
     @property
     def env_id(self) -> str:
-        text = (REPO / "conf" / "env" / f"{self.env}.yaml").read_text()
-        return re.search(r"^id:\s*(\S+)", text, re.M).group(1)
+        return env_id(self.env)
 
     @property
     def record(self) -> Path:
