@@ -11,6 +11,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+# Two xdist workers run beside each other (and beside whatever else the machine runs), some cases at 2-3 torch
+# threads: OpenMP threads that spin would then starve each other (one 2-thread case here took 466 s for 100
+# steps beside a benchmark job). A sleeping wait policy changes only the speed, never a number (rl_cli/threads.py);
+# set before torch loads, inherited by the CLI subprocesses; a wait policy of your own wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig

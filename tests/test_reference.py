@@ -1,20 +1,55 @@
 """TD3 and DDPG against recorded reference runs (tests/reference/README.md): the same bytes in eval.csv, the same
 losses in train.csv, the recorded step-300 checkpoint resuming to the same end, and checkpoints written before the
-agent redesign still loading, resuming and evaluating."""
+agent redesign still loading, resuming and evaluating.
+
+A run's last bits depend on the CPU (MKL and torch pick AVX2 or AVX-512 kernels, and MKL's strict mode is
+reproducible only within one code path), so the recordings are kept per CPU kind (``cpu_kind()``); on a kind with
+no recording the byte-for-byte cases skip and say how to record one:
+
+    .venv/bin/python -m tests.test_reference --record
+"""
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import csv
 import json
 import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
+import torch
 
 from .conftest import eval_cli, run_cli, train_cli
 
 REFERENCE = Path(__file__).parent / "reference"
+PRE_REDESIGN = REFERENCE / "pre_redesign"  # ef56e1f's step-300 checkpoints and its eval.csv
+FIRST_RECORDING_CPU = "GenuineIntel-AVX512"  # where ef56e1f's numbers were recorded
 NOISE = {"td3": "gaussian", "ddpg": "ou"}
+RECORDED_FILES = ("eval.csv", "train.csv", "step_0000000300.pt", "step_0000000300.buffer.pt")
+
+
+def cpu_kind() -> str:
+    """What a run's numbers depend on here: the CPU's vendor and the kernels torch dispatches to (AVX2, AVX512)."""
+    vendor = "unknown"
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                vendor = line.split(":", 1)[1].strip()
+                break
+    return f"{vendor}-{torch.backends.cpu.get_cpu_capability()}"
+
+
+def recorded(algo: str) -> Path:
+    """This CPU kind's recording of ``algo``, or a skip that says how to make one."""
+    folder = REFERENCE / cpu_kind() / algo
+    if not (folder / "eval.csv").exists():
+        recorded_kinds = sorted(d.name for d in REFERENCE.iterdir() if d.is_dir() and d != PRE_REDESIGN)
+        pytest.skip(f"no reference run recorded for this CPU kind ({cpu_kind()}; recorded: "
+                    f"{', '.join(recorded_kinds)}): python -m tests.test_reference --record")
+    return folder
 
 
 def command(algo: str, run: Path, *extra: str) -> list[str]:
@@ -32,11 +67,12 @@ def losses(path: Path) -> list[dict[str, str]]:
 
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg"])
-def test_same_eval_bytes_and_losses_as_before_the_redesign(algo, tmp_path):
+def test_same_eval_bytes_and_losses_as_recorded(algo, tmp_path):
+    folder = recorded(algo)
     result = train_cli(*command(algo, tmp_path / "run"))
     assert result.returncode == 0, result.stderr
-    assert (tmp_path / "run" / "eval.csv").read_bytes() == (REFERENCE / algo / "eval.csv").read_bytes()
-    assert losses(tmp_path / "run" / "train.csv") == losses(REFERENCE / algo / "train.csv")
+    assert (tmp_path / "run" / "eval.csv").read_bytes() == (folder / "eval.csv").read_bytes()
+    assert losses(tmp_path / "run" / "train.csv") == losses(folder / "train.csv")
 
 
 def resume_from(algo: str, folder: Path, tmp_path: Path, name: str) -> tuple[list[str], Path]:
@@ -53,15 +89,16 @@ def resume_from(algo: str, folder: Path, tmp_path: Path, name: str) -> tuple[lis
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg"])
 def test_the_recorded_checkpoint_resumes_to_the_recorded_end(algo, tmp_path):
-    rows, _ = resume_from(algo, REFERENCE / algo, tmp_path, "new")
-    assert rows[-2:] == (REFERENCE / algo / "eval.csv").read_text().splitlines()[-2:]  # steps 400 and 600
+    folder = recorded(algo)
+    rows, _ = resume_from(algo, folder, tmp_path, "new")
+    assert rows[-2:] == (folder / "eval.csv").read_text().splitlines()[-2:]  # steps 400 and 600
 
 
 @pytest.mark.parametrize("algo", ["td3", "ddpg"])
 def test_a_checkpoint_from_before_the_redesign_resumes_and_evaluates(algo, tmp_path):
     """Written by ef56e1f's code (its numbers predate MKL_CBWR, so only the format is checked: it loads, the run
     continues to step 600 with evaluations at 400 and 600, and rl-eval scores it)."""
-    rows, checkpoint = resume_from(algo, REFERENCE / algo / "pre_redesign", tmp_path, "old")
+    rows, checkpoint = resume_from(algo, PRE_REDESIGN / algo, tmp_path, "old")
     assert [row.split(",")[0] for row in rows[-2:]] == ["400", "600"]
     scored = eval_cli(f"checkpoint={checkpoint}", "episodes=2", f"out={tmp_path / 'score.json'}")
     assert scored.returncode == 0, scored.stderr
@@ -72,10 +109,38 @@ def test_a_checkpoint_from_before_the_redesign_resumes_and_evaluates(algo, tmp_p
 @pytest.mark.parametrize("algo", ["td3", "ddpg"])
 def test_without_rl_clis_thread_defaults_the_first_recording_is_reproduced(algo, tmp_path, monkeypatch):
     """RL_CLI_THREAD_DEFAULTS=0 (no MKL_CBWR) at one thread gives the numbers of the code before it, byte for byte:
-    the way to reproduce records made before (the MuJoCo benchmark's TD3/DDPG runs among them)."""
+    the way to reproduce records made before (the MuJoCo benchmark's TD3/DDPG runs among them), on the CPU kind
+    they were made on."""
+    if cpu_kind() != FIRST_RECORDING_CPU:
+        pytest.skip(f"the first recording was made on {FIRST_RECORDING_CPU}, this CPU is {cpu_kind()}")
     monkeypatch.delenv("MKL_CBWR", raising=False)  # this process's import of rl_cli set it; the child must not get it
     result = run_cli(command(algo, tmp_path / "run"), cwd=tmp_path, env={"RL_CLI_THREAD_DEFAULTS": "0"})
     assert result.returncode == 0, result.stderr[-2000:]
-    first = (REFERENCE / algo / "pre_redesign" / "eval.csv").read_bytes()
+    first = (PRE_REDESIGN / algo / "eval.csv").read_bytes()
     assert (tmp_path / "run" / "eval.csv").read_bytes() == first
-    assert first != (REFERENCE / algo / "eval.csv").read_bytes()  # MKL_CBWR did change the numbers
+    assert first != (REFERENCE / FIRST_RECORDING_CPU / algo / "eval.csv").read_bytes()  # MKL_CBWR changed them
+
+
+def record(force: bool = False) -> Path:
+    """Run the reference command for TD3 and DDPG and keep its files as this CPU kind's recording."""
+    target = REFERENCE / cpu_kind()
+    if target.exists() and not force:
+        raise SystemExit(f"{target} exists: a recording is made once, on purpose (--force replaces it)")
+    with tempfile.TemporaryDirectory() as scratch:
+        for algo in NOISE:
+            run = Path(scratch) / algo
+            result = train_cli(*command(algo, run))
+            if result.returncode != 0:
+                raise SystemExit(result.stderr)
+            (target / algo).mkdir(parents=True, exist_ok=True)
+            for name in RECORDED_FILES:
+                source = run / name if name.endswith(".csv") else run / "checkpoints" / name
+                shutil.copyfile(source, target / algo / name)
+    return target
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description="Record this CPU kind's reference runs (tests/reference/).")
+    parser.add_argument("--record", action="store_true", required=True)
+    parser.add_argument("--force", action="store_true", help="replace an existing recording")
+    print(f"recorded {record(parser.parse_args().force)}")
