@@ -24,6 +24,7 @@ from rl_cli.errors import CheckpointError, Diverged
 from rl_cli.evaluation import record_episode, run_episodes
 from rl_cli.logger import hparams_from_config
 from rl_cli.signals import GracefulStop, StopRequested
+from rl_cli.threads import on_one_thread
 
 
 def crossed(previous: int, current: int, every: int) -> bool:
@@ -130,7 +131,8 @@ def collect_action(c: Components, s: LoopSettings, obs: np.ndarray, step: int) -
     shape = (obs.shape[0], c.envs.single_action_space.shape[0])
     if step < s.learning_starts:
         return c.warmup_rng.uniform(-1.0, 1.0, size=shape).astype(np.float32)
-    return c.agent.explore(obs, step)
+    with on_one_thread():  # a row per env: bits that would depend on the thread count, and no gain from threads
+        return c.agent.explore(obs, step)
 
 
 def checkpoint_state(c: Components, s: LoopSettings, state: LoopState) -> dict[str, Any]:

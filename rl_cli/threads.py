@@ -10,7 +10,10 @@ region, so nothing of it spins) and back up when they go. benchmarks/contention.
 That is only allowed because the thread count no longer changes a number: ``MKL_CBWR=AUTO,STRICT`` (MKL's
 conditional numerical reproducibility), set on import before torch loads MKL, makes every matrix product give the
 same bits at any thread count, and the few reductions whose split depends on the thread count (gradient norms)
-are computed row by row (rl_cli/optim.py). tests/test_threads.py checks eval.csv bytes and train.csv losses at 1,
+are computed row by row (rl_cli/optim.py). Strict mode does not cover every shape, though: on an AVX2 CPU (AMD
+EPYC, measured) products of 2-10 rows, such as the actor's forward over several envs' observations, gave other bits
+at 2 threads than at 1, so acting runs on one thread (``on_one_thread``): it gains nothing from more. The updates'
+batches were invariant on both CPUs measured. tests/test_threads.py checks eval.csv bytes and train.csv losses at 1,
 2 and 3 threads with every switch, and across a change of thread count mid-run.
 
 A user's choice always wins: ``threads=N``, ``OMP_NUM_THREADS`` or ``MKL_NUM_THREADS`` fix the count, their own
@@ -20,10 +23,11 @@ what rl_cli sets on import (torch's own behaviour; the run's numbers then depend
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
-from collections.abc import Callable, Mapping, MutableMapping
+from collections.abc import Callable, Iterator, Mapping, MutableMapping
 
 # RL_CLI_THREAD_DEFAULTS=0 turns the import-time defaults off (torch's behaviour, benchmarks' "before")
 SWITCH = "RL_CLI_THREAD_DEFAULTS"
@@ -63,6 +67,22 @@ def counts_invariant(precision: str = "fp32", environ: Mapping[str, str] = os.en
 
 
 _TORCH_DEFAULT: list[int] = []
+
+
+@contextlib.contextmanager
+def on_one_thread() -> Iterator[None]:
+    """torch on one thread inside, its count restored after: for acting's small products (see the module text)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    if threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def torch_default_threads() -> int:

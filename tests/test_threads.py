@@ -24,6 +24,7 @@ from rl_cli.threads import (
     ThreadGovernor,
     apply_thread_defaults,
     counts_invariant,
+    on_one_thread,
     thread_defaults,
     threads_for_load,
     user_fixed_count,
@@ -160,6 +161,16 @@ def test_the_governor_looks_only_when_a_look_is_due():
     for _ in range(1000):
         governor.poll()
     assert len(looks) == 1  # the first sample only: half a second has not passed
+
+
+def test_acting_runs_on_one_thread_and_the_count_comes_back():
+    torch.set_num_threads(2)
+    with on_one_thread():
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == 2
+    with pytest.raises(RuntimeError), on_one_thread():
+        raise RuntimeError("an error inside")
+    assert torch.get_num_threads() == 2
 
 
 # ---------------------------------------------------------------- numbers at any thread count (real runs)
