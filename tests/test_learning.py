@@ -6,10 +6,10 @@ rl_cli's quick start (experiment=quickstart) reaches 1000 by 35k steps on seeds 
 SAC on Pendulum-v1 after 10k steps, checked by hand for seeds 0, 1 and 2 (-110, -132, -120; the test runs seed 0):
 rl-train algo=sac env=pendulum seed=<s> total_steps=10000 learning_starts=1000 eval.every=10000 eval.episodes=10.
 
-They run in the pytest process (an xdist worker, beside the other tests) with torch's default thread count: a
-different thread count splits the matrix products differently and makes a different run (TD3 seed 0 with threads=1
-ends at -379 on Pendulum, one of its ten evaluation episodes never swinging up). The OpenMP wait policy
-(rl_cli/threads.py) changes only the speed, not the numbers.
+They run in the pytest process (an xdist worker, beside the other tests) with torch's default thread count, which
+since issue 20 changes no number (rl_cli/threads.py); the CPU kind does (AVX2 or AVX-512 kernels give other last
+bits, tests/reference/README.md), so each run is a different draw on another kind of machine and the thresholds
+keep a margin for that.
 """
 
 from __future__ import annotations

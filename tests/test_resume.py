@@ -54,8 +54,8 @@ def column(path: Path, index: int = 0) -> list[str]:
     return [line.split(",")[index] for line in path.read_text().splitlines()[1:]]
 
 
-# two cases in make test-fast, every case in make test (each one runs two real processes for ~10 s)
-FAST_CASES = {"td3-gaussian", "sac-pendulum"}
+# one case in make test-fast, every case in make test (each one runs two real processes: 80-90 s beside a benchmark job)
+FAST_CASES = {"td3-gaussian"}
 
 
 @pytest.mark.parametrize("case", [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
@@ -88,7 +88,7 @@ def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
     assert [e.step for e in events.Scalars("eval/return_mean")] == [int(s) for s in column(ref / "eval.csv")]
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("signum", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow)])
 def test_signal_writes_checkpoint_and_exits_cleanly_then_resumes_exactly(signum, tmp_path):
     args = [*BASE, "env=pendulum"]
     ref, cut = tmp_path / "ref", tmp_path / "cut"

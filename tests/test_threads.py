@@ -44,7 +44,8 @@ SWITCHES = {
                                       "algo.utd=2", "env.num_envs=2", "algo.obs_norm=true"],
     "ddpg-envs3-norm-scale": ["algo=ddpg", "env.num_envs=3", "algo.obs_norm=true", "algo.reward_scale=3.0"],
 }
-FAST = {"td3", "sac-layernorm-clip-utd2-envs2"}
+# make test-fast runs the case with the most switches (it found the several-envs case on AVX2); make test all
+FAST = {"sac-layernorm-clip-utd2-envs2"}
 
 
 def losses(path: Path) -> list[dict[str, str]]:
