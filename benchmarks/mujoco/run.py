@@ -19,6 +19,7 @@ report and tables from the recorded CSVs only, so they do not depend on which ru
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import functools
 import json
@@ -197,12 +198,21 @@ def git_commit() -> str:
     return head.stdout.strip() + ("+dirty" if dirty else "")
 
 
+def host_name() -> str:
+    """The machine and its CPU model: a run's last bits depend on the CPU kind (tests/reference/README.md)."""
+    model = ""
+    with contextlib.suppress(OSError):
+        model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                      if line.startswith("model name")), "")
+    return f"{platform.node()} ({model})" if model else platform.node()
+
+
 def run_cell(cell: Cell) -> int:
     """Run (or continue) one cell, noting each segment's commit, host and wall time in ``benchmark.json``."""
     cell.run_dir.mkdir(parents=True, exist_ok=True)
     meta_path = cell.run_dir / "benchmark.json"
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {"segments": []}
-    segment = {"commit": git_commit(), "host": platform.node(), "cpus": os.cpu_count(),
+    segment = {"commit": git_commit(), "host": host_name(), "cpus": os.cpu_count(),
                "python": platform.python_version(), "from_step": checkpoint_step(cell.run_dir),
                "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "command": " ".join(cell.command()[1:])}
     meta["segments"].append(segment)
