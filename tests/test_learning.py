@@ -28,9 +28,10 @@ PENDULUM = ["env=pendulum", "seed=0", "total_steps=10000", "learning_starts=1000
 
 # the longest run first: under pytest-xdist it then overlaps the rest of the suite (conftest orders slow first)
 def test_quickstart_solves_inverted_pendulum(tmp_path):
-    """make train's preset as it is (35k steps, updates from step 256): seeds 0-4 ended at 1000 on this machine
-    (first reached at 22k-35k steps; seed 0 at 27k, holding it to the end); the test runs seed 0 and asks for the
-    solved return at the end, less a margin of one early fall in ten episodes for another CPU's rounding."""
+    """make train's preset as it is (35k steps, updates from step 256): seeds 0-4 ended at 1000 on the Intel
+    machine and, with the current code, on an AMD EPYC (first reached at 22.5k-35k steps; seed 0 at 25k there,
+    holding it to the end); the test runs seed 0 and asks for the solved return at the end, less a margin of one
+    early fall in ten episodes for another CPU's rounding."""
     cfg = compose_cfg(["experiment=quickstart", "seed=0", "log.progress=false"])
     final = train(cfg, run_dir=tmp_path)
     rows = (tmp_path / "eval.csv").read_text().splitlines()[1:]

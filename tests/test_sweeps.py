@@ -4,6 +4,7 @@ Optuna search, TensorBoard HParams, and rl-report over a real sweep."""
 from __future__ import annotations
 
 import csv
+import itertools
 import os
 import signal
 import socket
@@ -107,10 +108,11 @@ def test_joblib_jobs_run_in_parallel_and_share_the_cores(joblib_sweep):
     sweep, result = joblib_sweep
     share = max(1, (os.cpu_count() or 1) // 2)
     assert result.stdout.count(f"torch threads: {share} (") == 4, result.stdout[-2000:]
-    # jobs 0 and 1 started before either finished: their run intervals overlap
+    # two jobs ran at once: some pair's run intervals overlap (not necessarily jobs 0 and 1: on a loaded machine
+    # the second worker can still be importing torch when the 2-second job 0 ends, as it did under CI on 2 cores)
     spans = [((job / ".hydra" / "config.yaml").stat().st_mtime, (job / "checkpoints" / "last.pt").stat().st_mtime)
-             for job in _job_dirs(sweep)[:2]]
-    assert spans[0][0] < spans[1][1] and spans[1][0] < spans[0][1], spans
+             for job in _job_dirs(sweep)]
+    assert any(a[0] < b[1] and b[0] < a[1] for a, b in itertools.combinations(spans, 2)), spans
 
 
 def _hparams_events(tb_dir: Path) -> tuple[dict[str, object], list[str]]:
