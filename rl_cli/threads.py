@@ -28,6 +28,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping, MutableMapping
+from pathlib import Path
 
 # RL_CLI_THREAD_DEFAULTS=0 turns the import-time defaults off (torch's behaviour, benchmarks' "before")
 SWITCH = "RL_CLI_THREAD_DEFAULTS"
@@ -83,6 +84,18 @@ def on_one_thread() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(threads)
+
+
+def cpu_kind() -> str:
+    """What a run's last bits depend on besides the code: the CPU vendor and the kernels torch dispatches to
+    (e.g. ``GenuineIntel-AVX512``, ``AuthenticAMD-AVX2``); MKL's strict mode is reproducible only within one kind."""
+    import torch
+
+    vendor = "unknown"
+    with contextlib.suppress(OSError):
+        vendor = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                       if line.startswith("vendor_id")), vendor)
+    return f"{vendor}-{torch.backends.cpu.get_cpu_capability()}"
 
 
 def torch_default_threads() -> int:

@@ -12,7 +12,6 @@ no recording the byte-for-byte cases skip and say how to record one:
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
 import json
 import shutil
@@ -20,7 +19,8 @@ import tempfile
 from pathlib import Path
 
 import pytest
-import torch
+
+from rl_cli.threads import cpu_kind
 
 from .conftest import eval_cli, run_cli, train_cli
 
@@ -29,17 +29,6 @@ PRE_REDESIGN = REFERENCE / "pre_redesign"  # ef56e1f's step-300 checkpoints and 
 FIRST_RECORDING_CPU = "GenuineIntel-AVX512"  # where ef56e1f's numbers were recorded
 NOISE = {"td3": "gaussian", "ddpg": "ou"}
 RECORDED_FILES = ("eval.csv", "train.csv", "step_0000000300.pt", "step_0000000300.buffer.pt")
-
-
-def cpu_kind() -> str:
-    """What a run's numbers depend on here: the CPU's vendor and the kernels torch dispatches to (AVX2, AVX512)."""
-    vendor = "unknown"
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("vendor_id"):
-                vendor = line.split(":", 1)[1].strip()
-                break
-    return f"{vendor}-{torch.backends.cpu.get_cpu_capability()}"
 
 
 def recorded(algo: str) -> Path:

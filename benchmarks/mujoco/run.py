@@ -19,7 +19,6 @@ report and tables from the recorded CSVs only, so they do not depend on which ru
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
 import functools
 import json
@@ -199,12 +198,10 @@ def git_commit() -> str:
 
 
 def host_name() -> str:
-    """The machine and its CPU model: a run's last bits depend on the CPU kind (tests/reference/README.md)."""
-    model = ""
-    with contextlib.suppress(OSError):
-        model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                      if line.startswith("model name")), "")
-    return f"{platform.node()} ({model})" if model else platform.node()
+    """The machine and its CPU kind: a run's last bits depend on it (tests/reference/README.md)."""
+    from rl_cli.threads import cpu_kind
+
+    return f"{platform.node()} ({cpu_kind()})"
 
 
 def run_cell(cell: Cell) -> int:
