@@ -1,7 +1,9 @@
-"""How fast rl-train answers an invalid override, against `python -c "import torch"` on the same machine.
+"""How fast rl-train answers an invalid override, and how long a tiny real run takes end to end, against
+`python -c "import torch"` on the same machine.
 
-Both commands alternate in one invocation (the host's noise hits both alike); prints the medians and the ratio.
-The goal (issue 12): the invalid override answers in under 0.6x the time torch alone takes to import.
+The commands alternate in one invocation (the host's noise hits all alike); prints the medians and the ratio.
+The goal (issue 12): the invalid override answers in under 0.6x the time torch alone takes to import. The tiny run
+(Pendulum, 300 steps, 44 updates, one evaluation episode) is nearly all start-up: imports, building, the logs.
 
     python benchmarks/startup.py [--repeats 9]
 """
@@ -17,6 +19,8 @@ import time
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
+TINY_RUN = ["env=pendulum", "total_steps=300", "learning_starts=256", "eval.every=300", "eval.episodes=1",
+            "log.progress=false", "threads=1"]
 
 
 def wall(command: list[str]) -> float:
@@ -35,13 +39,20 @@ def main() -> None:
             "rl-train algo.tau=1.5": [str(BIN / "rl-train"), "algo.tau=1.5", f"hydra.run.dir={tmp}/run"],
             "rl-train seed=-1": [str(BIN / "rl-train"), "seed=-1", f"hydra.run.dir={tmp}/run"],
             "rl-train algo=nope": [str(BIN / "rl-train"), "algo=nope", f"hydra.run.dir={tmp}/run"],
+            "rl-train, 300-step run": [str(BIN / "rl-train"), *TINY_RUN],  # each in a new run dir
         }
-        for command in cases.values():  # warm the page cache
-            wall(command)
+        runs = iter(range(1_000_000))
+
+        def timed(name: str) -> float:
+            extra = [f"hydra.run.dir={tmp}/tiny{next(runs)}"] if name.endswith("run") else []
+            return wall([*cases[name], *extra])
+
+        for name in cases:  # warm the page cache
+            timed(name)
         times: dict[str, list[float]] = {name: [] for name in cases}
         for _ in range(args.repeats):
-            for name, command in cases.items():
-                times[name].append(wall(command))
+            for name in cases:
+                times[name].append(timed(name))
     torch_median = statistics.median(times["import torch"])
     print(f"{'command':28s} {'median s':>9s} {'min s':>7s} {'x import torch':>15s}")
     for name, values in times.items():

@@ -67,14 +67,30 @@ def clip_grad_norm(grad: Tensor, max_norm: float) -> Tensor:
     return norm
 
 
+# torch.optim.Adam's defaults, and the flags its state dict carries with fused=True
+BETAS = (0.9, 0.999)
+EPS = 1e-8
+TORCH_GROUP_FLAGS = {"amsgrad": False, "maximize": False, "foreach": None, "capturable": False,
+                     "differentiable": False, "fused": True, "decoupled_weight_decay": False}
+
+
 class FlatAdam:
-    """torch.optim.Adam (fused kernel) over a module's flattened parameters, with optional gradient clipping."""
+    """Adam (torch's fused CPU/GPU kernel) over a module's flattened parameters, with optional gradient clipping.
+
+    It calls the kernel that ``torch.optim.Adam(fused=True)`` calls, with the same arguments, so the numbers are
+    torch's to the bit (tests/test_optim.py checks it), and keeps torch's state-dict format, so checkpoints load
+    either way. It does not go through ``torch.optim.Optimizer``: that class's first use imports torch._dynamo
+    (and sympy), about two seconds of every rl-train, rl-eval and sweep job's start-up for an optimiser over one
+    tensor.
+    """
 
     def __init__(self, module: nn.Module, lr: float, weight_decay: float = 0.0,
                  grad_clip_norm: float | None = None):
         self.params = flatten_parameters(module)
         self.grad_clip_norm = grad_clip_norm
-        self.optimizer = torch.optim.Adam([self.params], lr=lr, weight_decay=weight_decay, fused=True)
+        self.hyper: dict[str, Any] = {"lr": float(lr), "betas": BETAS, "eps": EPS,
+                                      "weight_decay": float(weight_decay)}
+        self.state: dict[str, Tensor] = {}  # step, exp_avg, exp_avg_sq: made at the first step, as torch does
 
     def step(self, loss: Tensor) -> None:
         """Zero the gradients, backpropagate ``loss``, clip the gradient norm if set, apply Adam."""
@@ -83,16 +99,39 @@ class FlatAdam:
         loss.backward()
         if self.grad_clip_norm is not None:
             clip_grad_norm(grad, self.grad_clip_norm)
-        self.optimizer.step()
+        if not self.state:
+            self.state = {"step": torch.zeros((), dtype=torch.float32, device=self.params.device),
+                          "exp_avg": torch.zeros_like(self.params), "exp_avg_sq": torch.zeros_like(self.params)}
+        state, hyper = self.state, self.hyper
+        state["step"].add_(1)
+        torch._fused_adam_([self.params], [grad], [state["exp_avg"]], [state["exp_avg_sq"]], [], [state["step"]],
+                           amsgrad=False, lr=hyper["lr"], beta1=hyper["betas"][0], beta2=hyper["betas"][1],
+                           weight_decay=hyper["weight_decay"], eps=hyper["eps"], maximize=False,
+                           grad_scale=None, found_inf=None)
 
     def state_dict(self) -> dict[str, Any]:
-        return self.optimizer.state_dict()
+        """torch.optim.Adam(fused=True)'s state dict for one parameter."""
+        group = {**self.hyper, **TORCH_GROUP_FLAGS, "params": [0]}
+        return {"state": {0: dict(self.state)} if self.state else {}, "param_groups": [group]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Load this class's state, or a per-parameter torch.optim.Adam state (older checkpoints), flattened."""
+        """Load this class's state, or a per-parameter torch.optim.Adam state (older checkpoints), flattened.
+
+        As torch.optim does, the saved hyperparameters replace the constructor's and the moments take the
+        parameters' dtype and device (the step count stays fp32).
+        """
         if len(state["param_groups"][0]["params"]) > 1:
             state = _flatten_adam_state(state)
-        self.optimizer.load_state_dict(state)
+        group = state["param_groups"][0]
+        self.hyper = {"lr": group["lr"], "betas": tuple(group["betas"]), "eps": group["eps"],
+                      "weight_decay": group["weight_decay"]}
+        saved = state["state"].get(0, {})
+        device, dtype = self.params.device, self.params.dtype
+        self.state = {key: value.to(device=device, dtype=torch.float32 if key == "step" else dtype).clone()
+                      for key, value in saved.items()}
+        if self.state and self.state["exp_avg"].shape != self.params.shape:
+            raise ValueError(f"optimizer state for {self.state['exp_avg'].numel()} parameters, the network has "
+                             f"{self.params.numel()}")
 
 
 def _flatten_adam_state(state: dict[str, Any]) -> dict[str, Any]:

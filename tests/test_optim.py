@@ -1,4 +1,4 @@
-"""Flat parameter storage and FlatAdam against per-parameter torch.optim.Adam and clip_grad_norm_."""
+"""Flat parameter storage and FlatAdam against torch.optim.Adam (fused and per-parameter) and clip_grad_norm_."""
 
 from __future__ import annotations
 
@@ -87,3 +87,50 @@ def test_flat_adam_loads_a_per_parameter_adam_state():
     for f, p in zip(flat_net.parameters(), plain_net.parameters(), strict=True):
         torch.testing.assert_close(f, p, atol=1e-6, rtol=0)
     assert int(flat_opt.state_dict()["state"][0]["step"]) == 3
+
+
+@pytest.mark.parametrize("weight_decay", [0.0, 1e-2])
+def test_flat_adam_is_torchs_fused_adam_to_the_bit_and_state_dicts_load_both_ways(weight_decay):
+    """FlatAdam calls fused Adam's kernel itself (not through torch.optim): every bit and its state dict must be
+    torch's, so that a run's numbers and its checkpoints are those of torch.optim.Adam(fused=True)."""
+    torch.manual_seed(0)
+    flat_net = Actor(4, 2, [16, 16])
+    torch_net = copy.deepcopy(flat_net)
+    flat_opt = FlatAdam(flat_net, lr=3e-3, weight_decay=weight_decay)
+    torch_params = flatten_parameters(torch_net)
+    torch_opt = torch.optim.Adam([torch_params], lr=3e-3, weight_decay=weight_decay, fused=True)
+    assert flat_opt.state_dict() == torch_opt.state_dict()  # before the first step: no state yet
+    g = torch.Generator().manual_seed(1)
+    batches = [torch.randn(8, 4, generator=g) for _ in range(6)]
+
+    def torch_step(x: torch.Tensor) -> None:
+        torch_params.grad.zero_()
+        _loss(torch_net, x).backward()
+        torch_opt.step()
+
+    for x in batches[:3]:
+        flat_opt.step(_loss(flat_net, x))
+        torch_step(x)
+    assert torch.equal(flat_opt.params, torch_params)
+    ours, theirs = flat_opt.state_dict(), torch_opt.state_dict()
+    assert ours["param_groups"] == theirs["param_groups"]
+    assert ours["state"].keys() == theirs["state"].keys() == {0}
+    assert all(torch.equal(ours["state"][0][k], theirs["state"][0][k]) for k in ("step", "exp_avg", "exp_avg_sq"))
+
+    # torch's state into a fresh FlatAdam (the constructor's lr is replaced by the saved one, as torch does),
+    # ours into a fresh torch Adam: both continue exactly
+    resumed_net = copy.deepcopy(torch_net)
+    resumed = FlatAdam(resumed_net, lr=1.0, weight_decay=weight_decay)
+    resumed.load_state_dict(copy.deepcopy(theirs))
+    other_net = copy.deepcopy(flat_net)
+    other_params = flatten_parameters(other_net)
+    other = torch.optim.Adam([other_params], lr=1.0, weight_decay=weight_decay, fused=True)
+    other.load_state_dict(copy.deepcopy(ours))
+    for x in batches[3:]:
+        torch_step(x)
+        resumed.step(_loss(resumed_net, x))
+        other_params.grad.zero_()
+        _loss(other_net, x).backward()
+        other.step()
+    assert torch.equal(resumed.params, torch_params) and torch.equal(other_params, torch_params)
+    assert int(resumed.state_dict()["state"][0]["step"]) == 6

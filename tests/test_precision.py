@@ -54,7 +54,7 @@ def test_update_matmuls_follow_precision_and_everything_else_is_fp32(algo, preci
     assert all(value.dtype == torch.float32 for value in metrics.values()), metrics
     for opt in [agent.actor_opt, agent.critic_opt]:
         assert opt.params.dtype == torch.float32 and opt.params.grad.dtype == torch.float32
-        state = opt.optimizer.state[opt.params]
+        state = opt.state_dict()["state"][0]
         assert state["exp_avg"].dtype == torch.float32 and state["exp_avg_sq"].dtype == torch.float32
 
 
