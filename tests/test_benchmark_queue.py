@@ -59,6 +59,20 @@ def test_plan_keeps_queue_order_and_the_minutes(bench):
     assert [c.label() for c in run.plan(queue[:1], 10, 1, {})[0]] == ["sac Hopper-v5 seed 0"]
 
 
+def test_queue_guesses_follow_this_cpu_kinds_recorded_runs(bench, monkeypatch):
+    """A CPU kind that ran the queue's SAC HalfCheetah guess (70 min) in 84 min scales every other guess by 1.2;
+    runs recorded on another host do not count."""
+    monkeypatch.setattr(run, "host_name", lambda: "vm (SomeCPU-AVX2)")
+    ledger = {"a": {"name": "sac", "env_id": "HalfCheetah-v5", "seed": "1", "host": "vm (SomeCPU-AVX2)",
+                    "wall_s": "5040", "steps": "300000"},
+              "b": {"name": "td3", "env_id": "HalfCheetah-v5", "seed": "0", "host": "vm (OtherCPU-AVX512)",
+                    "wall_s": "600", "steps": "300000"}}
+    hopper = cells(("sac", "hopper", 0, 70))[0]
+    minutes, source = run.estimated_minutes(hopper, ledger)
+    assert minutes == pytest.approx(84.0) and source == "queue guess x1.20 (1 run(s) on this CPU kind)"
+    assert run.estimated_minutes(hopper, {"b": ledger["b"]}) == (70.0, "queue guess")
+
+
 def test_collect_without_local_runs_keeps_every_record_and_reports_them(bench):
     queue = cells(("td3", "hopper", 0, 40), ("td3", "hopper", 1, 40), ("sac", "hopper", 0, 70))
     before = {p.name: p.read_bytes() for p in run.RECORDS.iterdir()}

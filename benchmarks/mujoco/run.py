@@ -153,7 +153,19 @@ def estimated_minutes(cell: Cell, ledger: dict[str, dict[str, str]]) -> tuple[fl
                 if r["name"] == cell.name and r["env_id"] == cell.env_id and r["wall_s"] and r["steps"]]
     if recorded:
         return left * statistics.median(recorded) / 60, f"recorded wall time of {len(recorded)} run(s)"
+    scale, runs = guess_scale(ledger, host_name())
+    if runs:
+        return scale * cell.minutes * left / STEPS, f"queue guess x{scale:.2f} ({runs} run(s) on this CPU kind)"
     return cell.minutes * left / STEPS, "queue guess"
+
+
+def guess_scale(ledger: dict[str, dict[str, str]], host: str) -> tuple[float, int]:
+    """(median of recorded wall time / the queue's guess over the runs recorded on ``host``, how many): the
+    guesses were made on one CPU, and another runs the whole queue faster or slower (1.0 and 0 when none)."""
+    guesses = {(c.name, c.env_id, c.seed): c.minutes for c in read_queue()}
+    ratios = [float(r["wall_s"]) / 60 / guesses[key] for r in ledger.values()
+              if r["host"] == host and r["wall_s"] and (key := (r["name"], r["env_id"], int(r["seed"]))) in guesses]
+    return (statistics.median(ratios), len(ratios)) if ratios else (1.0, 0)
 
 
 def plan(cells: list[Cell], minutes: float, jobs: int, ledger: dict[str, dict[str, str]]) -> list[list[Cell]]:
