@@ -34,10 +34,9 @@ from .conftest import RL_TRAIN, compose_cfg, train_cli
 
 SHORT = ["env=pendulum", "total_steps=800", "learning_starts=300", "eval.every=400", "eval.episodes=2",
          "log.every=100", "checkpoint.every=400", "log.progress=false"]
+# each algorithm with its switches together (every switch is on in some case): the plain algorithms' paths are
+# parts of these, so they have no case of their own (they cost 95 s of make test for no path the others miss)
 SWITCHES = {
-    "td3": ["algo=td3"],
-    "ddpg": ["algo=ddpg"],
-    "sac": ["algo=sac"],
     "td3-layernorm-clip-norm-scale": ["algo=td3", "network.layer_norm=true", "algo.grad_clip_norm=0.5",
                                       "algo.obs_norm=true", "algo.reward_scale=0.1"],
     "sac-layernorm-clip-utd2-envs2": ["algo=sac", "network.layer_norm=true", "algo.grad_clip_norm=0.5",

@@ -273,8 +273,10 @@ def test_one_ctrl_c_during_start_up_stops_before_anything_is_written(tmp_path):
 
 # --- 1. a signal stops the whole sweep, under every launcher ------------------------------------------------------
 
+# 64-64 networks: what is tested is how the sweep stops and resumes, not the width
 SWEEP = ["env=pendulum", "total_steps=30000", "learning_starts=200", "algo.batch_size=64", "eval.every=1000",
-         "eval.episodes=1", "log.every=500", "checkpoint.every=1000", "log.progress=false", "seed=0,1,2"]
+         "eval.episodes=1", "log.every=500", "checkpoint.every=1000", "log.progress=false", "seed=0,1,2",
+         "network.hidden_sizes=[64,64]"]
 LAUNCHER = {"basic": ["threads=1"], "parallel": ["hydra/launcher=parallel", "hydra.launcher.n_jobs=2"],
             "submitit": ["hydra/launcher=submitit"]}
 
