@@ -10,6 +10,12 @@ They run in the pytest process (an xdist worker, beside the other tests) with to
 since issue 20 changes no number (rl_cli/threads.py); the CPU kind does (AVX2 or AVX-512 kernels give other last
 bits, tests/reference/README.md), so each run is a different draw on another kind of machine and the thresholds
 keep a margin for that.
+
+They keep the default 256-256 networks although these runs are about 40% of make test's CPU time: 64-64 networks ran
+2.5-3x faster but learned less reliably within the same budgets (hand-checked on an AMD EPYC, 2026-12-17, seeds 0-2
+unless said): the quick start's seed 1 ended at 85 (seed 0 first reached 1000 at 30k instead of 25k); Pendulum
+10k TD3 -113 / -135 / -641, DDPG -113 / -998 / -123, SAC -112 / -135 / -122, TD3 n_step=3 -375 / -142 / -132, and
+one-step TD3's -113 on seed 0 would leave the n-step test nothing to tell apart.
 """
 
 from __future__ import annotations
