@@ -43,8 +43,9 @@ SWITCHES = {
                                       "algo.utd=2", "env.num_envs=2", "algo.obs_norm=true"],
     "ddpg-envs3-norm-scale": ["algo=ddpg", "env.num_envs=3", "algo.obs_norm=true", "algo.reward_scale=3.0"],
 }
-# make test-fast runs the case with the most switches (it found the several-envs case on AVX2); make test all
-FAST = {"sac-layernorm-clip-utd2-envs2"}
+# make test-fast runs the cheapest case that catches the several-envs finding on AVX2 (acting without
+# threads.on_one_thread fails it at 3 threads there: checked 2026-12-17; 27 s against the SAC case's 85); make test all
+FAST = {"ddpg-envs3-norm-scale"}
 
 
 def losses(path: Path) -> list[dict[str, str]]:
