@@ -134,3 +134,11 @@ def test_flat_adam_is_torchs_fused_adam_to_the_bit_and_state_dicts_load_both_way
         other.step()
     assert torch.equal(resumed.params, torch_params) and torch.equal(other_params, torch_params)
     assert int(resumed.state_dict()["state"][0]["step"]) == 6
+
+
+def test_flat_adam_refuses_a_state_for_another_network_size():
+    small_net = Actor(4, 2, [8])
+    small, large = FlatAdam(small_net, lr=1e-3), FlatAdam(Actor(4, 2, [16]), lr=1e-3)
+    small.step(_loss(small_net, torch.randn(3, 4)))
+    with pytest.raises(ValueError, match="optimizer state for 58 parameters"):
+        large.load_state_dict(small.state_dict())
