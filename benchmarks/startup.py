@@ -11,6 +11,7 @@ The goal (issue 12): the invalid override answers in under 0.6x the time torch a
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import subprocess
 import sys
@@ -41,7 +42,7 @@ def main() -> None:
             "rl-train algo=nope": [str(BIN / "rl-train"), "algo=nope", f"hydra.run.dir={tmp}/run"],
             "rl-train, 300-step run": [str(BIN / "rl-train"), *TINY_RUN],  # each in a new run dir
         }
-        runs = iter(range(1_000_000))
+        runs = itertools.count()
 
         def timed(name: str) -> float:
             extra = [f"hydra.run.dir={tmp}/tiny{next(runs)}"] if name.endswith("run") else []
