@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import shutil
 import sys
+from types import SimpleNamespace
 
 import pytest
 
@@ -86,3 +87,32 @@ def test_collect_without_local_runs_keeps_every_record_and_reports_them(bench):
     assert f"{sum(finals) / 2:.0f} [" in hopper and "(n=2)" in hopper and "| 2410 |" in hopper
     assert "sac" in matrix.splitlines()[0] and "| - |" in hopper  # SAC not recorded yet
     assert "td3 | 2 |" in detail
+
+
+def test_pauses_are_left_out_of_the_measured_rate_and_the_running_time(bench):
+    """A run of 10 s per 1000 steps that spent 300 s stopped by --pause is measured at 10 s per 1000 steps, and its
+    ledger row keeps the wall time and adds the running time without the pause; only a recorded running time
+    (else the wall time) feeds the estimates."""
+    cell = cells(("sac", "hopper", 1, 70))[0]
+    cell.run_dir.mkdir(parents=True)
+    start = 1_700_000_000.0
+    stamp = run.time.strftime(run.STAMP, run.time.localtime(start))
+    end = run.time.strftime(run.STAMP, run.time.localtime(start + 900))
+    (cell.run_dir / "benchmark.json").write_text(run.json.dumps(
+        {"segments": [{"commit": "abc", "started": stamp, "ended": end, "wall_s": 900}]}))
+    # steps 31k..90k at 10 s per 1000 steps, and the pause between the rows at 60k and 61k
+    rows = ["step,sps,time_s"]
+    for step in range(31_000, 91_000, 1000):
+        rows.append(f"{step},100,{(step - 31_000) / 100 + (300 if step > 60_000 else 0):.1f}")
+    (cell.run_dir / "train.csv").write_text("\n".join(rows) + "\n")
+    assert run.learning_seconds_per_step(cell.run_dir) == pytest.approx(890 / 59_000)  # no pause noted yet
+    for event, at in (("pause", start + 290), ("unpause", start + 590)):
+        run.SWEEP.mkdir(parents=True, exist_ok=True)
+        with open(run.SWEEP / run.PAUSES, "a") as handle:
+            handle.write(f"{event},{at:.0f}\n")
+    assert run.learning_seconds_per_step(cell.run_dir) == pytest.approx(0.01)
+    finished = SimpleNamespace(last_step=300_000, final_return=1.0)  # what ledger_row reads of rl_cli's run record
+    row = run.ledger_row(cell, finished)
+    assert (row["wall_s"], row["running_s"]) == ("900", "600")
+    assert run.running_seconds(row) == 600 and run.running_seconds({"wall_s": "900", "running_s": ""}) == 900
+    assert run.paused_seconds(start, start + 400) == pytest.approx(110)  # the overlap only

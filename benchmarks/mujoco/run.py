@@ -40,11 +40,13 @@ RECORDS = RESULTS / "runs"
 LEDGER = RESULTS / "runs.csv"
 QUEUE = HERE / "queue.csv"
 SWEEP = REPO / "outputs" / "benchmark" / "mujoco"
+PAUSES = "pauses.csv"  # in SWEEP: one row per --pause and --unpause (event, epoch seconds)
+STAMP = "%Y-%m-%d %H:%M:%S %Z"  # how run_cell writes a segment's start and end (local time)
 BIN = Path(sys.executable).parent
 STEPS = 300_000
 CHECKPOINT_EVERY = 10_000
 LEDGER_FIELDS = ("record", "name", "algo", "env_id", "seed", "steps", "final_return", "commits", "host", "cpus",
-                 "python", "started", "finished", "wall_s", "median_sps", "command")
+                 "python", "started", "finished", "wall_s", "running_s", "median_sps", "command")
 
 # Seed-mean returns the README's table sits beside. TD3 paper: v1 tasks, 10 seeds (Fujimoto et al. 2018).
 PAPER_TD3_300K = {"HalfCheetah-v5": 7697, "Hopper-v5": 2410, "Walker2d-v5": 3335, "Ant-v5": 1953}
@@ -119,8 +121,48 @@ def train_rows(run_dir: Path) -> list[dict[str, str]]:
         return [row for row in csv.DictReader(handle) if row.get("time_s") and row.get("step")]
 
 
+def note_pause(event: str) -> None:
+    """Append a --pause ("pause") or --unpause ("unpause") with its time, so that wall times can leave it out."""
+    SWEEP.mkdir(parents=True, exist_ok=True)
+    with open(SWEEP / PAUSES, "a") as handle:
+        handle.write(f"{event},{time.time():.0f}\n")
+
+
+def pause_intervals(now: float | None = None) -> list[tuple[float, float]]:
+    """(start, end) epoch seconds of every pause noted here; one not yet ended lasts until ``now``."""
+    path = SWEEP / PAUSES
+    events = [line.split(",") for line in path.read_text().split()] if path.is_file() else []
+    intervals: list[tuple[float, float]] = []
+    started: float | None = None
+    for event, stamp in events:
+        if event == "pause" and started is None:
+            started = float(stamp)
+        elif event == "unpause" and started is not None:
+            intervals.append((started, float(stamp)))
+            started = None
+    if started is not None:
+        intervals.append((started, time.time() if now is None else now))
+    return intervals
+
+
+def paused_seconds(start: float, end: float) -> float:
+    """Seconds between ``start`` and ``end`` (epoch) that the jobs spent stopped by --pause."""
+    return sum(max(0.0, min(end, b) - max(start, a)) for a, b in pause_intervals(now=end))
+
+
+def epoch(stamp: str) -> float:
+    return time.mktime(time.strptime(stamp, STAMP))
+
+
+def segments(run_dir: Path) -> list[dict]:
+    """The run's segments (one per start or resume) as ``run_cell`` noted them in benchmark.json."""
+    path = run_dir / "benchmark.json"
+    return json.loads(path.read_text())["segments"] if path.is_file() else []
+
+
 def learning_seconds_per_step(run_dir: Path, learning_starts: int = 25_000) -> float | None:
-    """Wall seconds per env step after the warm-up, evaluations included, over the run's last resume segment."""
+    """Running seconds per env step after the warm-up, evaluations included and pauses (--pause) left out, over
+    the run's last resume segment."""
     rows = train_rows(run_dir)
     segment: list[dict[str, str]] = []
     for row in rows:  # time_s restarts on resume: keep the rows after the last restart
@@ -131,7 +173,11 @@ def learning_seconds_per_step(run_dir: Path, learning_starts: int = 25_000) -> f
     if len(segment) < 5:
         return None
     first, last = segment[0], segment[-1]
-    return (float(last["time_s"]) - float(first["time_s"])) / (int(last["step"]) - int(first["step"]))
+    seconds = float(last["time_s"]) - float(first["time_s"])
+    if noted := segments(run_dir):  # time_s counts from about when the segment started
+        origin = epoch(noted[-1]["started"])
+        seconds -= paused_seconds(origin + float(first["time_s"]), origin + float(last["time_s"]))
+    return seconds / (int(last["step"]) - int(first["step"]))
 
 
 def read_ledger() -> dict[str, dict[str, str]]:
@@ -149,22 +195,29 @@ def estimated_minutes(cell: Cell, ledger: dict[str, dict[str, str]]) -> tuple[fl
         rate = learning_seconds_per_step(run_dir)
         if rate is not None:
             return left * rate / 60, f"measured here ({run_dir.name})"
-    recorded = [float(r["wall_s"]) / float(r["steps"]) for r in ledger.values()
-                if r["name"] == cell.name and r["env_id"] == cell.env_id and r["wall_s"] and r["steps"]]
+    recorded = [running_seconds(r) / float(r["steps"]) for r in ledger.values()
+                if r["name"] == cell.name and r["env_id"] == cell.env_id and running_seconds(r) and r["steps"]]
     if recorded:
-        return left * statistics.median(recorded) / 60, f"recorded wall time of {len(recorded)} run(s)"
+        return left * statistics.median(recorded) / 60, f"recorded running time of {len(recorded)} run(s)"
     scale, runs = guess_scale(ledger, host_name())
     if runs:
         return scale * cell.minutes * left / STEPS, f"queue guess x{scale:.2f} ({runs} run(s) on this CPU kind)"
     return cell.minutes * left / STEPS, "queue guess"
 
 
+def running_seconds(row: dict[str, str]) -> float:
+    """A ledger row's running time: its wall time less the pauses, where they are known (0 when no time is)."""
+    value = row.get("running_s") or row.get("wall_s")
+    return float(value) if value else 0.0
+
+
 def guess_scale(ledger: dict[str, dict[str, str]], host: str) -> tuple[float, int]:
-    """(median of recorded wall time / the queue's guess over the runs recorded on ``host``, how many): the
+    """(median of recorded running time / the queue's guess over the runs recorded on ``host``, how many): the
     guesses were made on one CPU, and another runs the whole queue faster or slower (1.0 and 0 when none)."""
     guesses = {(c.name, c.env_id, c.seed): c.minutes for c in read_queue()}
-    ratios = [float(r["wall_s"]) / 60 / guesses[key] for r in ledger.values()
-              if r["host"] == host and r["wall_s"] and (key := (r["name"], r["env_id"], int(r["seed"]))) in guesses]
+    ratios = [running_seconds(r) / 60 / guesses[key] for r in ledger.values()
+              if r["host"] == host and running_seconds(r)
+              and (key := (r["name"], r["env_id"], int(r["seed"]))) in guesses]
     return (statistics.median(ratios), len(ratios)) if ratios else (1.0, 0)
 
 
@@ -223,14 +276,14 @@ def run_cell(cell: Cell) -> int:
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {"segments": []}
     segment = {"commit": git_commit(), "host": host_name(), "cpus": os.cpu_count(),
                "python": platform.python_version(), "from_step": checkpoint_step(cell.run_dir),
-               "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "command": " ".join(cell.command()[1:])}
+               "started": time.strftime(STAMP), "command": " ".join(cell.command()[1:])}
     meta["segments"].append(segment)
     meta_path.write_text(json.dumps(meta, indent=1))
     started = time.perf_counter()
     print(f"start {cell.label()}: {segment['command']}", flush=True)
     with open(cell.run_dir / "benchmark.log", "a") as log:
         code = subprocess.run(cell.command(), cwd=REPO, stdout=log, stderr=subprocess.STDOUT).returncode
-    segment.update(ended=time.strftime("%Y-%m-%d %H:%M:%S %Z"), wall_s=round(time.perf_counter() - started),
+    segment.update(ended=time.strftime(STAMP), wall_s=round(time.perf_counter() - started),
                    rc=code)
     meta_path.write_text(json.dumps(meta, indent=1))
     print(f"end {cell.label()}: exit {code} after {segment['wall_s']} s", flush=True)
@@ -296,16 +349,17 @@ def median_sps(run_dir: Path) -> str:
 
 
 def ledger_row(cell: Cell, run) -> dict[str, str]:
-    meta_path = cell.run_dir / "benchmark.json"
-    segments = json.loads(meta_path.read_text())["segments"] if meta_path.is_file() else []
-    walls = [s["wall_s"] for s in segments if "wall_s" in s]
-    first = segments[0] if segments else {}
+    noted = [s for s in segments(cell.run_dir) if "wall_s" in s]
+    walls = [s["wall_s"] for s in noted]
+    paused = [paused_seconds(epoch(s["started"]), epoch(s["ended"])) for s in noted]
+    first = noted[0] if noted else {}
     return {"record": cell.record.name, "name": cell.name, "algo": cell.algo, "env_id": cell.env_id,
             "seed": str(cell.seed), "steps": str(run.last_step), "final_return": f"{run.final_return:.1f}",
-            "commits": " ".join(dict.fromkeys(s["commit"] for s in segments)), "host": first.get("host", ""),
+            "commits": " ".join(dict.fromkeys(s["commit"] for s in noted)), "host": first.get("host", ""),
             "cpus": str(first.get("cpus", "")), "python": first.get("python", ""),
-            "started": first.get("started", ""), "finished": segments[-1].get("ended", "") if segments else "",
-            "wall_s": str(sum(walls)) if walls else "", "median_sps": median_sps(cell.run_dir),
+            "started": first.get("started", ""), "finished": noted[-1].get("ended", "") if noted else "",
+            "wall_s": str(sum(walls)) if walls else "",
+            "running_s": str(round(sum(walls) - sum(paused))) if walls else "", "median_sps": median_sps(cell.run_dir),
             "command": " ".join(cell.command()[1:])}
 
 
@@ -457,8 +511,10 @@ def main() -> None:
         status()
     elif args.pause:
         signal_driver(signal.SIGSTOP)
+        note_pause("pause")
     elif args.unpause:
         signal_driver(signal.SIGCONT)
+        note_pause("unpause")
     else:
         drive(args.drive)
 
