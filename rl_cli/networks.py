@@ -145,6 +145,41 @@ def squashed_gaussian_log_prob(u: Tensor, eps: Tensor, log_std: Tensor) -> Tenso
     return (gaussian - log_det).sum(dim=-1, keepdim=True)
 
 
+class _OutputLayer(torch.autograd.Function):
+    """bias + x @ weight for an ensemble's output layer (weight [n, in, 1]): the forward is the same ``baddbmm``, the
+    backward avoids batched products. MKL's batched products with one output column (or a contraction of one) took
+    5-10x longer than the same products as n plain ones (benchmarks/RESULTS.md, "The critics' output layer"), which
+    give the same bits (tests/test_agent_math.py compares the gradients with autograd's for baddbmm). The forward
+    stays batched: no faster form gave the same bits."""
+
+    @staticmethod
+    def forward(ctx, bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        return torch.baddbmm(bias, x, weight)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+        x, weight = ctx.saved_tensors
+        need_bias, need_x, need_weight = ctx.needs_input_grad
+        # what autograd gives baddbmm: the bias gradient summed over the batch, dx = g W^T, dW = x^T g; with one
+        # output column dx is an outer product (one rounding per element, as in the batched product)
+        grad_bias = grad.sum(dim=1, keepdim=True) if need_bias else None
+        grad_x = grad * weight.transpose(1, 2) if need_x else None
+        grad_weight = None
+        if need_weight:
+            grad_weight = weight.new_empty(weight.shape)
+            for member, (xi, g) in enumerate(zip(x, grad, strict=True)):
+                torch.mm(xi.t(), g, out=grad_weight[member])
+        return grad_bias, grad_x, grad_weight
+
+
+def ensemble_linear(bias: Tensor, x: Tensor, weight: Tensor) -> Tensor:
+    """bias + x @ weight per member, [n, B, out]: by ``_OutputLayer`` when there is one output column."""
+    if weight.shape[-1] == 1:
+        return _OutputLayer.apply(bias, x, weight)
+    return torch.baddbmm(bias, x, weight)
+
+
 class EnsembleLinear(nn.Module):
     """n independent linear layers applied to n input batches: x [n, B, in] -> [n, B, out]."""
 
@@ -161,7 +196,7 @@ class EnsembleLinear(nn.Module):
         nn.init.uniform_(self.bias, -bound, bound)
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)
+        return ensemble_linear(self.bias, x, self.weight)
 
 
 class EnsembleLayerNorm(nn.Module):
@@ -208,7 +243,7 @@ class CriticEnsemble(nn.Module):
                 x = F.layer_norm(x, x.shape[-1:]) * norm.weight.detach() + norm.bias.detach()
             x = self.act_fn(x)
         out = self.layers[-1]
-        return in_fp32(torch.baddbmm, out.bias.detach(), x, out.weight.detach())
+        return in_fp32(ensemble_linear, out.bias.detach(), x, out.weight.detach())
 
     def q1_frozen(self, obs: Tensor, act: Tensor) -> Tensor:
         """Q_1(obs, act) with the critic's parameters detached: gradients flow to the action only.

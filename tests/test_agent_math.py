@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 from rl_cli.agents.td3 import TD3Agent
 from rl_cli.buffer import Batch
-from rl_cli.networks import Actor, CriticEnsemble
+from rl_cli.networks import Actor, CriticEnsemble, ensemble_linear
 from rl_cli.normalizer import ObsNormalizer
 from rl_cli.optim import flatten_parameters, soft_update
 
@@ -197,3 +197,30 @@ def test_ensemble_members_initialise_like_independent_linears():
     bound = 1 / (OBS + ACT) ** 0.5
     assert w.abs().max() <= bound and w.abs().max() > 0.9 * bound
     assert not torch.equal(w[0], w[1])
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize(("n", "batch", "width"), [(1, 6, 4), (2, 64, 32), (2, 256, 256), (3, 100, 256),
+                                                   (10, 256, 64)])
+def test_ensemble_output_layer_gradients_are_autograds_bits(n, batch, width, threads):
+    """The critics' output layer computes its backward member by member (networks._OutputLayer): its output
+    and its bias, input and weight gradients must be autograd's for torch.baddbmm bit for bit, through a loss
+    shaped like the critic loss (whose gradient reaches the layer expanded from a scalar)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        g = torch.Generator().manual_seed(n * batch + width)
+        bias = torch.randn(n, 1, 1, generator=g)
+        x = torch.randn(n, batch, width, generator=g).relu_()
+        weight = torch.randn(n, width, 1, generator=g) / width ** 0.5
+        y = torch.randn(batch, 1, generator=g)
+        results = []
+        for fn in (torch.baddbmm, ensemble_linear):
+            leaves = [t.clone().requires_grad_(True) for t in (bias, x, weight)]
+            q = fn(*leaves)
+            (q - y).pow(2).mean(dim=(1, 2)).sum().backward()
+            results.append([q.detach(), *(t.grad for t in leaves)])
+    finally:
+        torch.set_num_threads(previous)
+    for name, expected, got in zip(("output", "bias grad", "input grad", "weight grad"), *results, strict=True):
+        assert torch.equal(expected, got), name
