@@ -349,9 +349,10 @@ def median_sps(run_dir: Path) -> str:
 
 
 def ledger_row(cell: Cell, run) -> dict[str, str]:
-    noted = [s for s in segments(cell.run_dir) if "wall_s" in s]
-    walls = [s["wall_s"] for s in noted]
-    paused = [paused_seconds(epoch(s["started"]), epoch(s["ended"])) for s in noted]
+    noted = segments(cell.run_dir)  # all of them made the run; only those that ended have a wall time
+    ended = [s for s in noted if "wall_s" in s]
+    walls = [s["wall_s"] for s in ended]
+    paused = [paused_seconds(epoch(s["started"]), epoch(s["ended"])) for s in ended]
     first = noted[0] if noted else {}
     return {"record": cell.record.name, "name": cell.name, "algo": cell.algo, "env_id": cell.env_id,
             "seed": str(cell.seed), "steps": str(run.last_step), "final_return": f"{run.final_return:.1f}",
