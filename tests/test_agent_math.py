@@ -203,8 +203,8 @@ def test_ensemble_members_initialise_like_independent_linears():
 @pytest.mark.parametrize(("n", "batch", "width"), [(1, 6, 4), (2, 64, 32), (2, 256, 256), (3, 100, 256),
                                                    (10, 256, 64)])
 def test_ensemble_output_layer_gradients_are_autograds_bits(n, batch, width, threads):
-    """The critics' output layer computes its backward member by member (networks._OutputLayer): its output
-    and its bias, input and weight gradients must be autograd's for torch.baddbmm bit for bit, through a loss
+    """The critics' output layer computes its backward without batched products (networks._OutputLayer): its
+    output and its bias, input and weight gradients must be autograd's for torch.baddbmm bit for bit, through a loss
     shaped like the critic loss (whose gradient reaches the layer expanded from a scalar)."""
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)

@@ -89,10 +89,10 @@ def test_collect_without_local_runs_keeps_every_record_and_reports_them(bench):
     assert "td3 | 2 |" in detail
 
 
-def test_pauses_are_left_out_of_the_measured_rate_and_the_running_time(bench):
+def test_pauses_are_left_out_of_the_measured_rate_and_the_running_time(bench, monkeypatch):
     """A run of 10 s per 1000 steps that spent 300 s stopped by --pause is measured at 10 s per 1000 steps, and its
-    ledger row keeps the wall time and adds the running time without the pause; only a recorded running time
-    (else the wall time) feeds the estimates."""
+    ledger row keeps the wall time and adds the running time without the pause; a recorded running time (else the
+    wall time) feeds the estimates."""
     cell = cells(("sac", "hopper", 1, 70))[0]
     cell.run_dir.mkdir(parents=True)
     start = 1_700_000_000.0
@@ -107,12 +107,14 @@ def test_pauses_are_left_out_of_the_measured_rate_and_the_running_time(bench):
     (cell.run_dir / "train.csv").write_text("\n".join(rows) + "\n")
     assert run.learning_seconds_per_step(cell.run_dir) == pytest.approx(890 / 59_000)  # no pause noted yet
     for event, at in (("pause", start + 290), ("unpause", start + 590)):
-        run.SWEEP.mkdir(parents=True, exist_ok=True)
-        with open(run.SWEEP / run.PAUSES, "a") as handle:
-            handle.write(f"{event},{at:.0f}\n")
+        with monkeypatch.context() as clock:
+            clock.setattr(run.time, "time", lambda at=at: at)
+            run.note_pause(event)  # what --pause and --unpause write
     assert run.learning_seconds_per_step(cell.run_dir) == pytest.approx(0.01)
+    assert run.paused_seconds(start, start + 400) == pytest.approx(110)  # the overlap only
     finished = SimpleNamespace(last_step=300_000, final_return=1.0)  # what ledger_row reads of rl_cli's run record
     row = run.ledger_row(cell, finished)
     assert (row["wall_s"], row["running_s"]) == ("900", "600")
-    assert run.running_seconds(row) == 600 and run.running_seconds({"wall_s": "900", "running_s": ""}) == 900
-    assert run.paused_seconds(start, start + 400) == pytest.approx(110)  # the overlap only
+    assert run.running_seconds({"wall_s": "900", "running_s": ""}) == 900
+    (cell.run_dir / "train.csv").unlink()  # no local rate now: the estimate comes from the recorded running time
+    assert run.estimated_minutes(cell, {"r": row}) == (pytest.approx(10.0), "recorded running time of 1 run(s)")
