@@ -7,6 +7,7 @@ import csv
 import json
 import struct
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -46,7 +47,18 @@ def wandb_records(path: Path) -> list:
     return records
 
 
-def wandb_run(run_dir: Path) -> dict:
+def wandb_run(run_dir: Path, exit_wait_s: float = 30.0) -> dict:
+    """The run file's records, read again for up to ``exit_wait_s`` until its exit record is there: wandb-core's
+    writer can put that last record on disk just after ``finish()`` has returned (seen once, in a loaded run)."""
+    deadline = time.monotonic() + exit_wait_s
+    while True:
+        out = _read_wandb_run(run_dir)
+        if out["exit"] is not None or time.monotonic() > deadline:
+            return out
+        time.sleep(0.2)
+
+
+def _read_wandb_run(run_dir: Path) -> dict:
     (path,) = (run_dir / "wandb").glob("offline-run-*/run-*.wandb")
     out: dict = {"history": [], "summary": {}, "config": {}, "exit": None, "media": sorted(
         p.name for p in path.parent.glob("files/media/**/*.gif"))}
