@@ -129,7 +129,9 @@ def test_acting_stays_fp32_under_bf16():
 
 def test_bf16_on_a_cpu_without_bf16_units_says_so_in_one_line(tmp_path, monkeypatch):
     monkeypatch.setattr(build_module, "has_native_bf16", lambda device: False)
-    result = train_cli(*TINY, "precision=bf16", "total_steps=300", f"hydra.run.dir={tmp_path / 'run'}")
+    # small networks: bf16 updates are emulated (slow) on CPUs like the one this pretends to be
+    result = train_cli(*TINY, "precision=bf16", "total_steps=300", "network.hidden_sizes=[32,32]",
+                       f"hydra.run.dir={tmp_path / 'run'}")
     assert result.returncode == 0, result.stderr
     lines = [line for line in result.stderr.splitlines() if "precision=bf16" in line]
     assert len(lines) == 1 and "emulated" in lines[0], result.stderr
