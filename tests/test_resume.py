@@ -25,7 +25,7 @@ CASES = {
     "td3-ou-3envs": ["env=pendulum", "algo=td3", "noise=ou", "env.num_envs=3"],
     "td3-hopper-mujoco": ["env=hopper", "algo=td3", "noise=gaussian"],
     "sac-pendulum": ["env=pendulum", "algo=sac"],
-    # 64-64: bf16 is emulated on CPUs without bf16 units (AVX2), where a 256-256 run took 34 CPU-s here and this 7
+    # 64-64: bf16 is emulated on CPUs without bf16 units (AVX2), where a 256-256 run took 32 CPU-s alone here and this 6
     "td3-bf16": ["env=pendulum", "algo=td3", "precision=bf16", "network.hidden_sizes=[64,64]"],
     "td3-nstep3": ["env=pendulum", "algo=td3", "noise=gaussian", "algo.n_step=3"],
 }
