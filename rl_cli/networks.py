@@ -226,23 +226,24 @@ class CriticEnsemble(nn.Module):
 
     def forward(self, obs: Tensor, act: Tensor) -> Tensor:
         x = torch.cat([obs, act], dim=-1).expand(self.n_critics, -1, -1)
-        for i, layer in enumerate(self.layers[:-1]):
+        *hidden, out = self.layers  # unpacked: slicing a ModuleList builds a new one on every call
+        for i, layer in enumerate(hidden):
             x = layer(x)
             if self.norms is not None:
                 x = self.norms[i](x)
             x = self.act_fn(x)
-        return in_fp32(self.layers[-1], x)
+        return in_fp32(out, x)
 
     def forward_frozen(self, obs: Tensor, act: Tensor) -> Tensor:
         """All critics Q_i(obs, act), [n, B, 1], with their parameters detached: gradients reach the action only."""
         x = torch.cat([obs, act], dim=-1).expand(self.n_critics, -1, -1)
-        for i, layer in enumerate(self.layers[:-1]):
+        *hidden, out = self.layers
+        for i, layer in enumerate(hidden):
             x = torch.baddbmm(layer.bias.detach(), x, layer.weight.detach())
             if self.norms is not None:
                 norm = self.norms[i]
                 x = F.layer_norm(x, x.shape[-1:]) * norm.weight.detach() + norm.bias.detach()
             x = self.act_fn(x)
-        out = self.layers[-1]
         return in_fp32(ensemble_linear, out.bias.detach(), x, out.weight.detach())
 
     def q1_frozen(self, obs: Tensor, act: Tensor) -> Tensor:
@@ -251,11 +252,11 @@ class CriticEnsemble(nn.Module):
         The actor loss needs dQ_1/da but never the critics' own weight gradients, so skipping them saves work.
         """
         x = torch.cat([obs, act], dim=-1)
-        for i, layer in enumerate(self.layers[:-1]):
+        *hidden, out = self.layers
+        for i, layer in enumerate(hidden):
             x = torch.addmm(layer.bias[0].detach(), x, layer.weight[0].detach())
             if self.norms is not None:
                 norm = self.norms[i]
                 x = F.layer_norm(x, x.shape[-1:]) * norm.weight[0].detach() + norm.bias[0].detach()
             x = self.act_fn(x)
-        out = self.layers[-1]
         return in_fp32(torch.addmm, out.bias[0].detach(), x, out.weight[0].detach())

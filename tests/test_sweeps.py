@@ -210,7 +210,7 @@ def test_submitit_local_requeues_a_preempted_job_which_resumes(tmp_path):
     launcher = subprocess.Popen([str(RL_TRAIN), *args], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 300  # only guards against a hang: 1000 Pendulum steps can take 2 min under load
         while not list(tmp_path.glob("outputs/multirun/*/*/checkpoints/last.pt")):
             assert time.monotonic() < deadline and launcher.poll() is None, "no checkpoint appeared"
             time.sleep(0.2)
