@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+import torch
 
 from rl_cli.threads import cpu_kind
 
@@ -39,6 +40,13 @@ def recorded(algo: str) -> Path:
         pytest.skip(f"no reference run recorded for this CPU kind ({cpu_kind()}; recorded: "
                     f"{', '.join(recorded_kinds)}): python -m tests.test_reference --record")
     return folder
+
+
+def on_first_recording_cpu() -> bool:
+    """Whether this CPU takes the kernels the first recording was made with. Without MKL's strict mode MKL picks
+    kernels per CPU generation, not per ``cpu_kind()``: an AVX-512 Xeon without AMX (model 85, 2026-12-18) gave
+    TD3 other bits than the AMX machine (DDPG the same), while the strict-mode recordings matched there."""
+    return cpu_kind() == FIRST_RECORDING_CPU and torch.cpu._is_amx_tile_supported()
 
 
 def command(algo: str, run: Path, *extra: str) -> list[str]:
@@ -100,8 +108,9 @@ def test_without_rl_clis_thread_defaults_the_first_recording_is_reproduced(algo,
     """RL_CLI_THREAD_DEFAULTS=0 (no MKL_CBWR) at one thread gives the numbers of the code before it, byte for byte:
     the way to reproduce records made before (the MuJoCo benchmark's TD3/DDPG runs among them), on the CPU kind
     they were made on."""
-    if cpu_kind() != FIRST_RECORDING_CPU:
-        pytest.skip(f"the first recording was made on {FIRST_RECORDING_CPU}, this CPU is {cpu_kind()}")
+    if not on_first_recording_cpu():
+        pytest.skip(f"the first recording was made on {FIRST_RECORDING_CPU} with AMX, this CPU is {cpu_kind()}"
+                    f"{' without AMX' if cpu_kind() == FIRST_RECORDING_CPU else ''}")
     monkeypatch.delenv("MKL_CBWR", raising=False)  # this process's import of rl_cli set it; the child must not get it
     result = run_cli(command(algo, tmp_path / "run"), cwd=tmp_path, env={"RL_CLI_THREAD_DEFAULTS": "0"})
     assert result.returncode == 0, result.stderr[-2000:]
