@@ -118,3 +118,33 @@ def test_pauses_are_left_out_of_the_measured_rate_and_the_running_time(bench, mo
     assert run.running_seconds({"wall_s": "900", "running_s": ""}) == 900
     (cell.run_dir / "train.csv").unlink()  # no local rate now: the estimate comes from the recorded running time
     assert run.estimated_minutes(cell, {"r": row}) == (pytest.approx(10.0), "recorded running time of 1 run(s)")
+
+
+def test_a_job_that_finishes_early_takes_the_next_cell_that_still_fits(bench, monkeypatch):
+    """Planned for 100 min at the queue's guesses, two jobs get A and B, and C (60 min after A's 60) is left out;
+    the runs end at once here, so C then fits in the time left and runs once, while D (150 min) never fits; E,
+    whose run directory another rl-train holds, and F, a finished local run not yet collected, are skipped by the
+    plan and by the jobs."""
+    from rl_cli.rundir import RunDirLock
+
+    queue = cells(("td3", "ant", 0, 60), ("td3", "ant", 1, 60), ("td3", "ant", 2, 60), ("sac", "ant", 0, 150),
+                  ("sac", "hopper", 0, 10), ("sac", "hopper", 1, 10))
+    (queue[5].run_dir / "checkpoints").mkdir(parents=True)
+    (queue[5].run_dir / "checkpoints" / "step_0000300000.pt").write_bytes(b"")
+    monkeypatch.setattr(run, "read_queue", lambda: queue)
+    monkeypatch.setattr(run, "host_name", lambda: "vm (SomeCPU-AVX2)")
+    ran: list[str] = []
+    monkeypatch.setattr(run, "run_cell", lambda cell: ran.append(cell.label()) or 0)
+    lock = RunDirLock(queue[4].run_dir).acquire()
+    try:
+        assert run.in_use(queue[4].run_dir) and not run.in_use(queue[0].run_dir)
+        slots = run.plan(queue, 100, 2, {})
+        assert [[c.label() for c in slot] for slot in slots] == [["td3 Ant-v5 seed 0"], ["td3 Ant-v5 seed 1"]]
+        plan_file = bench / "plan.json"
+        plan_file.write_text(run.json.dumps({"deadline": run.time.time() + 100 * 60, "slots": [
+            [{**c.__dict__, "overrides": list(c.overrides)} for c in slot] for slot in slots]}))
+        run.drive(plan_file)
+    finally:
+        lock.release()
+    assert sorted(ran) == ["td3 Ant-v5 seed 0", "td3 Ant-v5 seed 1", "td3 Ant-v5 seed 2"]
+    assert not run.in_use(queue[4].run_dir)  # the probe took no lock of its own

@@ -11,7 +11,8 @@ algorithm's defaults, 10 deterministic eval episodes every 5k steps, one torch t
 checkpoint every 10k steps, in its own run directory ``outputs/benchmark/mujoco/<name>/<env>_seed<N>`` (so a
 survived unfinished run continues where it stopped). ``--next`` skips every cell recorded under
 ``results/runs/``, plans the rest in queue order onto two joblib jobs, keeps only those that finish within the
-minutes given at the measured rate, and starts a detached driver (its pid and log are in the sweep directory).
+minutes given at the measured rate, and starts a detached driver (its pid and log are in the sweep directory); a
+job whose runs end before the minutes are up takes the next pending cell that still fits in the time left.
 ``--collect`` merges: it adds or updates the records of finished local runs and never removes one, and builds the
 report and tables from the recorded CSVs only, so they do not depend on which runs this machine holds.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import fcntl
 import functools
 import json
 import os
@@ -29,6 +31,7 @@ import signal
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -223,10 +226,13 @@ def guess_scale(ledger: dict[str, dict[str, str]], host: str) -> tuple[float, in
 
 def plan(cells: list[Cell], minutes: float, jobs: int, ledger: dict[str, dict[str, str]]) -> list[list[Cell]]:
     """Cells in queue order onto ``jobs`` slots, each to the slot free first; a cell that would not finish within
-    ``minutes`` is left for later (a shorter one after it may still fit)."""
+    ``minutes`` is left for later (a shorter one after it may still fit), and one that needs no run here (see
+    ``to_run``) is skipped."""
     slots: list[list[Cell]] = [[] for _ in range(jobs)]
     busy = [0.0] * jobs
     for cell in cells:
+        if not to_run(cell):
+            continue
         needed, _ = estimated_minutes(cell, ledger)
         slot = busy.index(min(busy))
         if busy[slot] + needed <= minutes:
@@ -237,6 +243,40 @@ def plan(cells: list[Cell], minutes: float, jobs: int, ledger: dict[str, dict[st
 
 def pending(cells: list[Cell]) -> list[Cell]:
     return [c for c in cells if not c.record.is_file()]
+
+
+def in_use(run_dir: Path) -> bool:
+    """True while an rl-train holds the run directory's lock (a job of another driver, or a run started by hand):
+    a shared lock is refused while rl-train holds its exclusive one, and released at once otherwise."""
+    from rl_cli.rundir import LOCK_NAME
+
+    path = run_dir / LOCK_NAME
+    if not path.is_file():
+        return False
+    with open(path) as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(handle, fcntl.LOCK_UN)
+    return False
+
+
+def to_run(cell: Cell) -> bool:
+    """Whether a driver should start the cell: not while a process runs it, and not once its local run has reached
+    the last step (it waits for --collect)."""
+    return not in_use(cell.run_dir) and checkpoint_step(cell.run_dir) < STEPS
+
+
+def next_cell(cells: list[Cell], taken: set[Cell], minutes_left: float,
+              ledger: dict[str, dict[str, str]]) -> Cell | None:
+    """The first cell in queue order that no job has taken, that needs a run (``to_run``) and that would finish
+    within ``minutes_left`` (as in ``plan``, a longer one is left for later and a shorter one after it may go
+    first)."""
+    for cell in cells:
+        if cell not in taken and to_run(cell) and estimated_minutes(cell, ledger)[0] <= minutes_left:
+            return cell
+    return None
 
 
 # ---------------------------------------------------------------- the detached driver and its control
@@ -291,13 +331,30 @@ def run_cell(cell: Cell) -> int:
 
 
 def drive(plan_file: Path) -> None:
-    """The detached driver: each slot's cells one after another, the slots in parallel (joblib threads: each
-    job is a subprocess, so threads suffice)."""
+    """The detached driver: one joblib thread per job (each run is a subprocess, so threads suffice) that runs its
+    planned cells and then, until the deadline, the next pending cell that still fits in the time left, so a job
+    whose runs went faster than estimated takes another run instead of leaving its core idle."""
     from joblib import Parallel, delayed
 
-    slots = [[Cell(**{**c, "overrides": tuple(c["overrides"])}) for c in slot]
-             for slot in json.loads(plan_file.read_text())]
-    Parallel(n_jobs=len(slots), backend="threading")(delayed(lambda s: [run_cell(c) for c in s])(s) for s in slots)
+    planned = json.loads(plan_file.read_text())
+    slots = [[Cell(**{**c, "overrides": tuple(c["overrides"])}) for c in slot] for slot in planned["slots"]]
+    deadline = float(planned["deadline"])
+    taken = {cell for slot in slots for cell in slot}
+    choosing = threading.Lock()
+
+    def job(cells: list[Cell]) -> None:
+        for cell in cells:
+            run_cell(cell)
+        while True:
+            with choosing:
+                cell = next_cell(pending(read_queue()), taken, (deadline - time.time()) / 60, read_ledger())
+                if cell is None:
+                    return
+                taken.add(cell)
+            print(f"next: {cell.label()} fits in the {(deadline - time.time()) / 60:.0f} min left", flush=True)
+            run_cell(cell)
+
+    Parallel(n_jobs=len(slots), backend="threading")(delayed(job)(s) for s in slots)
     print("driver done", flush=True)
 
 
@@ -317,7 +374,9 @@ def start_next(minutes: float, jobs: int) -> None:
                  f"{source})")
     SWEEP.mkdir(parents=True, exist_ok=True)
     plan_file = SWEEP / "plan.json"
-    plan_file.write_text(json.dumps([[{**c.__dict__, "overrides": list(c.overrides)} for c in s] for s in slots]))
+    plan_file.write_text(json.dumps({
+        "deadline": time.time() + minutes * 60,
+        "slots": [[{**c.__dict__, "overrides": list(c.overrides)} for c in s] for s in slots]}))
     for number, slot in enumerate(slots):
         for cell in slot:
             needed, source = estimated_minutes(cell, ledger)
