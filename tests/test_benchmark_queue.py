@@ -148,3 +148,21 @@ def test_a_job_that_finishes_early_takes_the_next_cell_that_still_fits(bench, mo
         lock.release()
     assert sorted(ran) == ["td3 Ant-v5 seed 0", "td3 Ant-v5 seed 1", "td3 Ant-v5 seed 2"]
     assert not run.in_use(queue[4].run_dir)  # the probe took no lock of its own
+
+
+def test_a_queue_row_that_does_not_read_is_named_with_its_line(tmp_path):
+    """An override list with an unquoted comma splits the row into more fields: one line names the file, the row
+    and the fix, where a bare float() error named neither."""
+    good = tmp_path / "queue.csv"
+    good.write_text('name,algo,env,seed,overrides,minutes\n'
+                    'td3-paper,td3,walker2d,0,"network.hidden_sizes=[400,300] algo.batch_size=100",45\n')
+    assert run.read_queue(good)[0].overrides == ("network.hidden_sizes=[400,300]", "algo.batch_size=100")
+    bad = tmp_path / "bad.csv"
+    bad.write_text('name,algo,env,seed,overrides,minutes\ntd3,td3,hopper,0,,40\n'
+                   'td3-paper,td3,walker2d,0,network.hidden_sizes=[400,300],45\n')
+    with pytest.raises(run.QueueError, match=r"bad\.csv:3: a row is name,algo,env,seed,overrides,minutes \(quote"):
+        run.read_queue(bad)
+    short = tmp_path / "short.csv"
+    short.write_text("name,algo,env,seed,overrides,minutes\ntd3,td3,hopper\n")
+    with pytest.raises(run.QueueError, match=r"short\.csv:2: "):
+        run.read_queue(short)

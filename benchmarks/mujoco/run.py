@@ -103,10 +103,23 @@ class Cell:
         return f"{self.name} {self.env_id} seed {self.seed}"
 
 
+class QueueError(ValueError):
+    """A queue.csv row that does not read as a cell."""
+
+
 def read_queue(path: Path = QUEUE) -> list[Cell]:
+    cells = []
     with open(path, newline="") as handle:
-        return [Cell(row["name"], row["algo"], row["env"], int(row["seed"]), tuple(row["overrides"].split()),
-                     float(row["minutes"])) for row in csv.DictReader(handle)]
+        for line, row in enumerate(csv.DictReader(handle), start=2):
+            try:
+                if None in row:
+                    raise ValueError(f"{len(row) - 1 + len(row[None])} fields")
+                cells.append(Cell(row["name"], row["algo"], row["env"], int(row["seed"]),
+                                  tuple(row["overrides"].split()), float(row["minutes"])))
+            except (KeyError, TypeError, ValueError, AttributeError) as exc:
+                raise QueueError(f"{path}:{line}: a row is name,algo,env,seed,overrides,minutes (quote overrides "
+                                 f"that hold a comma): {exc}") from None
+    return cells
 
 
 def checkpoint_step(run_dir: Path) -> int:
@@ -347,7 +360,11 @@ def drive(plan_file: Path) -> None:
             run_cell(cell)
         while True:
             with choosing:
-                cell = next_cell(pending(read_queue()), taken, (deadline - time.time()) / 60, read_ledger())
+                try:
+                    cell = next_cell(pending(read_queue()), taken, (deadline - time.time()) / 60, read_ledger())
+                except QueueError as exc:  # edited while the driver runs: the jobs running now go on
+                    print(f"next: none, {exc}", flush=True)
+                    return
                 if cell is None:
                     return
                 taken.add(cell)
@@ -563,6 +580,13 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=120, help="with --next: runs must finish within this")
     parser.add_argument("--jobs", type=int, default=2, help="with --next: runs at a time (one torch thread each)")
     args = parser.parse_args()
+    try:
+        run_action(args)
+    except QueueError as exc:
+        sys.exit(f"error: {exc}")
+
+
+def run_action(args: argparse.Namespace) -> None:
     if args.next:
         start_next(args.minutes, args.jobs)
     elif args.collect:
