@@ -141,8 +141,7 @@ def test_a_job_that_finishes_early_takes_the_next_cell_that_still_fits(bench, mo
         slots = run.plan(queue, 100, 2, {})
         assert [[c.label() for c in slot] for slot in slots] == [["td3 Ant-v5 seed 0"], ["td3 Ant-v5 seed 1"]]
         plan_file = bench / "plan.json"
-        plan_file.write_text(run.json.dumps({"deadline": run.time.time() + 100 * 60, "slots": [
-            [{**c.__dict__, "overrides": list(c.overrides)} for c in slot] for slot in slots]}))
+        run.write_plan(plan_file, slots, deadline=run.time.time() + 100 * 60)
         run.drive(plan_file)
     finally:
         lock.release()

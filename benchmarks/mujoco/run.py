@@ -343,6 +343,12 @@ def run_cell(cell: Cell) -> int:
     return code
 
 
+def write_plan(plan_file: Path, slots: list[list[Cell]], deadline: float) -> None:
+    """What ``drive`` reads: each job's planned cells and the epoch time by which its further runs must end."""
+    plan_file.write_text(json.dumps({"deadline": deadline, "slots": [
+        [{**c.__dict__, "overrides": list(c.overrides)} for c in slot] for slot in slots]}))
+
+
 def drive(plan_file: Path) -> None:
     """The detached driver: one joblib thread per job (each run is a subprocess, so threads suffice) that runs its
     planned cells and then, until the deadline, the next pending cell that still fits in the time left, so a job
@@ -391,9 +397,7 @@ def start_next(minutes: float, jobs: int) -> None:
                  f"{source})")
     SWEEP.mkdir(parents=True, exist_ok=True)
     plan_file = SWEEP / "plan.json"
-    plan_file.write_text(json.dumps({
-        "deadline": time.time() + minutes * 60,
-        "slots": [[{**c.__dict__, "overrides": list(c.overrides)} for c in s] for s in slots]}))
+    write_plan(plan_file, slots, deadline=time.time() + minutes * 60)
     for number, slot in enumerate(slots):
         for cell in slot:
             needed, source = estimated_minutes(cell, ledger)
