@@ -62,6 +62,23 @@ class RunDirLock:
         self.fd = fd
         return self
 
+    @staticmethod
+    def held(run_dir: Path) -> bool:
+        """True while a process (an rl-train) holds ``run_dir``'s lock; the probe takes no lock of its own: a shared
+        lock is refused while the exclusive one is held, and released at once otherwise."""
+        path = Path(run_dir) / LOCK_NAME
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except FileNotFoundError:
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        finally:
+            os.close(fd)  # closing drops the shared lock if the probe got it
+        return False
+
     def release(self) -> None:
         """Clear the PID (a clean end leaves no owner to report) and drop the lock."""
         if self.fd is None:

@@ -137,7 +137,7 @@ def test_a_job_that_finishes_early_takes_the_next_cell_that_still_fits(bench, mo
     monkeypatch.setattr(run, "run_cell", lambda cell: ran.append(cell.label()) or 0)
     lock = RunDirLock(queue[4].run_dir).acquire()
     try:
-        assert run.in_use(queue[4].run_dir) and not run.in_use(queue[0].run_dir)
+        assert RunDirLock.held(queue[4].run_dir) and not RunDirLock.held(queue[0].run_dir)
         slots = run.plan(queue, 100, 2, {})
         assert [[c.label() for c in slot] for slot in slots] == [["td3 Ant-v5 seed 0"], ["td3 Ant-v5 seed 1"]]
         plan_file = bench / "plan.json"
@@ -146,7 +146,7 @@ def test_a_job_that_finishes_early_takes_the_next_cell_that_still_fits(bench, mo
     finally:
         lock.release()
     assert sorted(ran) == ["td3 Ant-v5 seed 0", "td3 Ant-v5 seed 1", "td3 Ant-v5 seed 2"]
-    assert not run.in_use(queue[4].run_dir)  # the probe took no lock of its own
+    assert not RunDirLock.held(queue[4].run_dir)  # the probe took no lock of its own
 
 
 def test_a_queue_row_that_does_not_read_is_named_with_its_line(tmp_path):

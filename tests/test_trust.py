@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from rl_cli.checkpoint import FORMAT, load
-from rl_cli.rundir import LOCK_NAME, cut_csv
+from rl_cli.rundir import LOCK_NAME, RunDirLock, cut_csv
 
 from .conftest import REPO, TINY, eval_cli, report_cli, train_cli
 
@@ -98,8 +98,10 @@ def test_a_second_process_on_the_same_directory_is_refused_while_the_first_runs(
     for args in (["resume=auto"], []):  # in this process: the lock is tried well before the first run ends
         second = rl_train(*TINY, "total_steps=600", f"hydra.run.dir={run}", *args)
         one_error_line(second, f"is in use by another rl-train (pid {first.pid})", code=2)
+    assert RunDirLock.held(run)  # what the benchmark queue probes before it starts a cell
     assert first.poll() is None  # the refusals came while the first run was still running
     assert first.wait(timeout=300) == 0, first.communicate()
+    assert not RunDirLock.held(run)
     assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
 
 
@@ -107,6 +109,7 @@ def test_a_lock_left_by_a_dead_process_is_taken_over(tmp_path, reference_600):
     run = tmp_path / "run"
     run.mkdir()
     (run / LOCK_NAME).write_text("999999999\n")  # what a SIGKILLed owner leaves: its pid, no lock held
+    assert not RunDirLock.held(run) and not RunDirLock.held(tmp_path / "never_made")
     result = rl_train(*TINY, "total_steps=600", f"hydra.run.dir={run}")
     assert result.returncode == 0, result.stderr
     assert "a previous rl-train (pid 999999999) ended without releasing" in result.stdout

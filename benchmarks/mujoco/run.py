@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import fcntl
 import functools
 import json
 import os
@@ -258,27 +257,12 @@ def pending(cells: list[Cell]) -> list[Cell]:
     return [c for c in cells if not c.record.is_file()]
 
 
-def in_use(run_dir: Path) -> bool:
-    """True while an rl-train holds the run directory's lock (a job of another driver, or a run started by hand):
-    a shared lock is refused while rl-train holds its exclusive one, and released at once otherwise."""
-    from rl_cli.rundir import LOCK_NAME
-
-    path = run_dir / LOCK_NAME
-    if not path.is_file():
-        return False
-    with open(path) as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return True
-        fcntl.flock(handle, fcntl.LOCK_UN)
-    return False
-
-
 def to_run(cell: Cell) -> bool:
     """Whether a driver should start the cell: not while a process runs it, and not once its local run has reached
     the last step (it waits for --collect)."""
-    return not in_use(cell.run_dir) and checkpoint_step(cell.run_dir) < STEPS
+    from rl_cli.rundir import RunDirLock
+
+    return not RunDirLock.held(cell.run_dir) and checkpoint_step(cell.run_dir) < STEPS
 
 
 def next_cell(cells: list[Cell], taken: set[Cell], minutes_left: float,
