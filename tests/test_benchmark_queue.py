@@ -165,3 +165,13 @@ def test_a_queue_row_that_does_not_read_is_named_with_its_line(tmp_path):
     short.write_text("name,algo,env,seed,overrides,minutes\ntd3,td3,hopper\n")
     with pytest.raises(run.QueueError, match=r"short\.csv:2: "):
         run.read_queue(short)
+
+
+def test_each_driver_log_line_is_one_write(monkeypatch):
+    """The driver's jobs are threads sharing its log: a line written in two pieces (print's text, then its
+    newline) let two jobs' lines run together, so each line must reach the file in one write."""
+    writes: list[str] = []
+    monkeypatch.setattr(run.sys, "stdout", SimpleNamespace(write=writes.append, flush=lambda: None))
+    run.log_line("start td3 Ant-v5 seed 2: ...")
+    run.log_line("driver done")
+    assert writes == ["start td3 Ant-v5 seed 2: ...\n", "driver done\n"]

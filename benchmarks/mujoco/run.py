@@ -306,6 +306,17 @@ def host_name() -> str:
     return f"{platform.node()} ({cpu_kind()})"
 
 
+_LOG_LOCK = threading.Lock()
+
+
+def log_line(message: str) -> None:
+    """One whole line of the driver's log: its jobs are threads, and ``print`` writes the text and the newline
+    separately, so two jobs starting at once ran their lines together."""
+    with _LOG_LOCK:
+        sys.stdout.write(f"{message}\n")
+        sys.stdout.flush()
+
+
 def run_cell(cell: Cell) -> int:
     """Run (or continue) one cell, noting each segment's commit, host and wall time in ``benchmark.json``."""
     cell.run_dir.mkdir(parents=True, exist_ok=True)
@@ -317,13 +328,13 @@ def run_cell(cell: Cell) -> int:
     meta["segments"].append(segment)
     meta_path.write_text(json.dumps(meta, indent=1))
     started = time.perf_counter()
-    print(f"start {cell.label()}: {segment['command']}", flush=True)
+    log_line(f"start {cell.label()}: {segment['command']}")
     with open(cell.run_dir / "benchmark.log", "a") as log:
         code = subprocess.run(cell.command(), cwd=REPO, stdout=log, stderr=subprocess.STDOUT).returncode
     segment.update(ended=time.strftime(STAMP), wall_s=round(time.perf_counter() - started),
                    rc=code)
     meta_path.write_text(json.dumps(meta, indent=1))
-    print(f"end {cell.label()}: exit {code} after {segment['wall_s']} s", flush=True)
+    log_line(f"end {cell.label()}: exit {code} after {segment['wall_s']} s")
     return code
 
 
@@ -353,16 +364,16 @@ def drive(plan_file: Path) -> None:
                 try:
                     cell = next_cell(pending(read_queue()), taken, (deadline - time.time()) / 60, read_ledger())
                 except QueueError as exc:  # edited while the driver runs: the jobs running now go on
-                    print(f"next: none, {exc}", flush=True)
+                    log_line(f"next: none, {exc}")
                     return
                 if cell is None:
                     return
                 taken.add(cell)
-            print(f"next: {cell.label()} fits in the {(deadline - time.time()) / 60:.0f} min left", flush=True)
+            log_line(f"next: {cell.label()} fits in the {(deadline - time.time()) / 60:.0f} min left")
             run_cell(cell)
 
     Parallel(n_jobs=len(slots), backend="threading")(delayed(job)(s) for s in slots)
-    print("driver done", flush=True)
+    log_line("driver done")
 
 
 def start_next(minutes: float, jobs: int) -> None:
