@@ -175,3 +175,21 @@ def test_each_driver_log_line_is_one_write(monkeypatch):
     run.log_line("start td3 Ant-v5 seed 2: ...")
     run.log_line("driver done")
     assert writes == ["start td3 Ant-v5 seed 2: ...\n", "driver done\n"]
+
+
+def test_a_run_recorded_only_on_another_cpu_kind_is_scaled_to_this_one(bench, monkeypatch):
+    """SAC Hopper ran only on a CPU that took 2x the queue's guesses; this one takes 0.5x: its 120 recorded
+    minutes become 30 here. Once this CPU kind has recorded the task, its own running time is used."""
+    queue = cells(("sac", "hopper", 0, 60), ("sac", "hopper", 1, 60), ("td3", "ant", 0, 60))
+    monkeypatch.setattr(run, "read_queue", lambda: queue)
+    monkeypatch.setattr(run, "host_name", lambda: "vm (Fast-AVX2)")
+
+    def row(cell, host: str, minutes: float) -> dict[str, str]:
+        return {"record": cell.record.name, "name": cell.name, "env_id": cell.env_id, "seed": str(cell.seed),
+                "steps": str(run.STEPS), "host": host, "running_s": str(minutes * 60)}
+
+    ledger = {"a": row(queue[0], "vm (Slow-AVX512)", 120), "b": row(queue[2], "vm (Fast-AVX2)", 30)}
+    minutes, source = run.estimated_minutes(queue[1], ledger)
+    assert minutes == pytest.approx(30.0) and "another CPU kind" in source
+    ledger["c"] = row(queue[0], "vm (Fast-AVX2)", 50)
+    assert run.estimated_minutes(queue[1], ledger) == (pytest.approx(50.0), "recorded running time of 1 run(s)")

@@ -204,17 +204,29 @@ def read_ledger() -> dict[str, dict[str, str]]:
 
 def estimated_minutes(cell: Cell, ledger: dict[str, dict[str, str]]) -> tuple[float, str]:
     """(minutes left for the cell, where the rate came from): a local run of the same algorithm and task, else
-    the recorded runs' median steps/s, else the queue's guess."""
+    the recorded runs' median steps/s (those of this CPU kind; runs on another kind scaled by how fast each kind
+    ran the queue against its guesses), else the queue's guess."""
     left = STEPS - checkpoint_step(cell.run_dir)
     for run_dir in [cell.run_dir, *sorted((SWEEP / cell.name).glob(f"{cell.env}_seed*"))]:
         rate = learning_seconds_per_step(run_dir)
         if rate is not None:
             return left * rate / 60, f"measured here ({run_dir.name})"
-    recorded = [running_seconds(r) / float(r["steps"]) for r in ledger.values()
+    here = host_name()
+    recorded = [r for r in ledger.values()
                 if r["name"] == cell.name and r["env_id"] == cell.env_id and running_seconds(r) and r["steps"]]
+    same_kind = [r for r in recorded if r["host"] == here]
+    if same_kind:
+        seconds = [running_seconds(r) / float(r["steps"]) for r in same_kind]
+        return left * statistics.median(seconds) / 60, f"recorded running time of {len(seconds)} run(s)"
+    scale, runs = guess_scale(ledger, here)
+    if recorded and runs:  # only other CPU kinds ran it: their time, at this kind's speed relative to theirs
+        seconds = [running_seconds(r) / float(r["steps"]) * scale / guess_scale(ledger, r["host"])[0]
+                   for r in recorded]
+        return (left * statistics.median(seconds) / 60,
+                f"recorded running time of {len(seconds)} run(s) on another CPU kind, scaled to this one")
     if recorded:
-        return left * statistics.median(recorded) / 60, f"recorded running time of {len(recorded)} run(s)"
-    scale, runs = guess_scale(ledger, host_name())
+        seconds = [running_seconds(r) / float(r["steps"]) for r in recorded]
+        return left * statistics.median(seconds) / 60, f"recorded running time of {len(seconds)} run(s)"
     if runs:
         return scale * cell.minutes * left / STEPS, f"queue guess x{scale:.2f} ({runs} run(s) on this CPU kind)"
     return cell.minutes * left / STEPS, "queue guess"
