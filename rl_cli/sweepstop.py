@@ -105,7 +105,8 @@ class SweepWatcher:
         self.pid = os.getpid()
         self.closed = threading.Event()
         self.killed: list[Path] = []
-        (self.sweep_dir / STOP_MARKER).unlink(missing_ok=True)  # an earlier run of this sweep was stopped
+        with contextlib.suppress(OSError):  # a sweep dir that cannot be made is the launcher's one-line error
+            (self.sweep_dir / STOP_MARKER).unlink(missing_ok=True)  # an earlier run of this sweep was stopped
         os.environ[SWEEP_PID_VAR] = str(self.pid)
         self.thread = threading.Thread(target=self._watch, name="rl_cli-sweep-stop", daemon=True)
         self.thread.start()

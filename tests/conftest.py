@@ -7,6 +7,7 @@ import io
 import os
 import subprocess
 import sys
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,6 +54,19 @@ class CliResult:
     stderr: str
 
 
+@contextlib.contextmanager
+def cli_warnings():
+    """Warnings as the installed command shows them: Python's default filters, printed on (redirected) stderr.
+    Under pytest they would be recorded instead, so a warning a user sees beside an error line went unnoticed."""
+    with warnings.catch_warnings():
+        warnings.resetwarnings()
+        for category in (DeprecationWarning, PendingDeprecationWarning, ImportWarning, ResourceWarning):
+            warnings.simplefilter("ignore", category)
+        warnings.showwarning = lambda message, category, filename, lineno, file=None, line=None: sys.stderr.write(
+            warnings.formatwarning(message, category, filename, lineno, line))
+        yield
+
+
 def run_in_process(entry: Callable[[], None], prog: str, args: Sequence[str]) -> CliResult:
     """A console entry point (rl_cli.train.cli, ...) run in this process with argv set: the same code path as the
     installed command, without a new interpreter and torch import per case. The environment is restored after."""
@@ -63,7 +77,7 @@ def run_in_process(entry: Callable[[], None], prog: str, args: Sequence[str]) ->
     code = 0
     sys.argv = [prog, *args]
     try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), cli_warnings():
             try:
                 entry()
             except SystemExit as exc:
