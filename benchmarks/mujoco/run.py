@@ -212,21 +212,20 @@ def estimated_minutes(cell: Cell, ledger: dict[str, dict[str, str]]) -> tuple[fl
         if rate is not None:
             return left * rate / 60, f"measured here ({run_dir.name})"
     here = host_name()
+    scale, runs = guess_scale(ledger, here)
     recorded = [r for r in ledger.values()
                 if r["name"] == cell.name and r["env_id"] == cell.env_id and running_seconds(r) and r["steps"]]
     same_kind = [r for r in recorded if r["host"] == here]
-    if same_kind:
-        seconds = [running_seconds(r) / float(r["steps"]) for r in same_kind]
-        return left * statistics.median(seconds) / 60, f"recorded running time of {len(seconds)} run(s)"
-    scale, runs = guess_scale(ledger, here)
-    if recorded and runs:  # only other CPU kinds ran it: their time, at this kind's speed relative to theirs
-        seconds = [running_seconds(r) / float(r["steps"]) * scale / guess_scale(ledger, r["host"])[0]
-                   for r in recorded]
-        return (left * statistics.median(seconds) / 60,
-                f"recorded running time of {len(seconds)} run(s) on another CPU kind, scaled to this one")
     if recorded:
-        seconds = [running_seconds(r) / float(r["steps"]) for r in recorded]
-        return left * statistics.median(seconds) / 60, f"recorded running time of {len(seconds)} run(s)"
+        rows = same_kind or recorded
+        # only other CPU kinds ran it: their time at this kind's speed relative to theirs, once this kind has runs
+        other_scale = {host: guess_scale(ledger, host)[0] for host in {r["host"] for r in rows}}
+        seconds = [running_seconds(r) / float(r["steps"]) * (scale / other_scale[r["host"]] if runs else 1.0)
+                   for r in rows]
+        source = f"recorded running time of {len(rows)} run(s)"
+        if not same_kind and runs:
+            source += " on another CPU kind, scaled to this one"
+        return left * statistics.median(seconds) / 60, source
     if runs:
         return scale * cell.minutes * left / STEPS, f"queue guess x{scale:.2f} ({runs} run(s) on this CPU kind)"
     return cell.minutes * left / STEPS, "queue guess"
