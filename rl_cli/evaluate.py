@@ -15,6 +15,7 @@ import json
 import math
 import os
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,8 @@ class EvalArgs:
 
 DEVICES = ("cpu", "cuda", "auto")
 SEED_MAX = 2**32 - 1
+RESULT_KEYS = {"checkpoint", "step", "env", "algo", "seed", "episodes", "returns"}  # what every rl-eval JSON has
+MAX_RESULT_BYTES = 64 * 2**20  # far above any result JSON; a larger file is not read to find out
 
 
 def parse_key_values(argv: list[str], schema: type, doc: str) -> Any:
@@ -68,17 +71,57 @@ def parse_args(argv: list[str]) -> EvalArgs:
     if args.seed is not None and not 0 <= args.seed <= SEED_MAX:
         raise ConfigError(f"seed={args.seed} is not allowed: must be an integer in [0, {SEED_MAX}]")
     if args.out is not None:
-        check_out_path(Path(args.out))
+        out = Path(args.out)
+        check_out_path(out, is_eval_result, "an rl-eval result")
+        if args.video:
+            check_video_path(out)
     return args
 
 
-def check_out_path(out: Path) -> None:
-    """out= must name a file that can be written: not a directory, under a directory (made if missing)."""
+def check_out_path(out: Path, is_ours: Callable[[Path], bool], what: str) -> None:
+    """out= must name a file that can be written: not a directory, under a directory (made if missing), and not
+    someone else's file. It may replace only what this command wrote there before, so a run's eval.csv or a
+    checkpoint named by mistake is never overwritten."""
     from rl_cli.rundir import check_can_write
 
     if out.is_dir():
         raise ConfigError(f"out={out} is a directory: give a file name, e.g. out={out / 'scores.json'}")
+    if out.exists() and not is_ours(out):
+        raise ConfigError(f"out={out} exists and is not {what}: it was left as it is; give a new file name")
     check_can_write(out.parent, "out=")
+
+
+def read_small_json(path: Path) -> Any:
+    """A JSON file's content, or None for anything else (large, binary, unreadable, not JSON)."""
+    try:
+        if path.stat().st_size > MAX_RESULT_BYTES:
+            return None
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+
+
+def eval_result(path: Path) -> dict[str, Any] | None:
+    """The JSON rl-eval wrote at ``path`` (recognised by its keys), or None for any other file."""
+    content = read_small_json(path)
+    return content if isinstance(content, dict) and content.keys() >= RESULT_KEYS else None
+
+
+def is_eval_result(path: Path) -> bool:
+    """Whether ``path`` holds a JSON that rl-eval wrote, i.e. one a rerun may replace."""
+    return eval_result(path) is not None
+
+
+def check_video_path(out: Path) -> None:
+    """The video goes beside the JSON as <stem>.mp4: never onto the JSON itself, nor over another file."""
+    video = out.with_suffix(".mp4")
+    if video == out:
+        raise ConfigError(f"out={out} names the results JSON and the video would be written to the same file: "
+                          f"give a .json name, e.g. out={out.with_suffix('.json')} (the video goes beside it)")
+    filmed = ((eval_result(out) if out.exists() else None) or {}).get("video")
+    if video.exists() and not (filmed and Path(filmed).resolve() == video.resolve()):
+        raise ConfigError(f"out={out}: the video would replace {video}, which no earlier rl-eval with this out= "
+                          "wrote; it was left as it is; give a new file name")
 
 
 def _finite_or_none(value: Any) -> Any:

@@ -25,7 +25,14 @@ from typing import Any
 import numpy as np
 
 from rl_cli.errors import ConfigError
-from rl_cli.evaluate import _finite_or_none, check_out_path, exit_on_error, parse_key_values, resolve_checkpoint
+from rl_cli.evaluate import (
+    _finite_or_none,
+    check_out_path,
+    exit_on_error,
+    parse_key_values,
+    read_small_json,
+    resolve_checkpoint,
+)
 
 FORMATS = {"onnx": ".onnx", "torchscript": ".pt"}
 ONNX_PACKAGES = ("onnx", "onnxruntime")
@@ -52,10 +59,27 @@ def parse_args(argv: list[str]) -> ExportArgs:
         given = "format is required" if args.format is None else f"format={args.format!r} is not allowed"
         raise ConfigError(f"{given}: must be one of {', '.join(FORMATS)}")
     if args.out is not None:
-        check_out_path(Path(args.out))
+        out = Path(args.out)
+        check_out_path(out, is_export, "a file rl-export wrote")
+        meta = metadata_path(out)
+        if meta.exists() and not is_export(out):
+            raise ConfigError(f"out={out}: its metadata would replace {meta}, which rl-export did not write; "
+                              "it was left as it is; give a new file name")
     if args.format == "onnx":
         require_onnx()
     return args
+
+
+def metadata_path(out: Path) -> Path:
+    """The JSON beside an exported file: <out>.json."""
+    return out.with_name(out.name + ".json")
+
+
+def is_export(out: Path) -> bool:
+    """Whether ``out`` is a file rl-export wrote (its metadata beside it names it), i.e. one a rerun may replace."""
+    meta = read_small_json(metadata_path(out))
+    return (out.is_file() and isinstance(meta, dict) and meta.get("file") == out.name
+            and meta.get("format") in FORMATS and "checked_max_abs_diff" in meta)
 
 
 def require_onnx() -> None:
@@ -139,7 +163,7 @@ def export(args: ExportArgs) -> dict[str, Any]:
     info = policy.info
     suffix = FORMATS[str(args.format)]
     out = Path(args.out) if args.out is not None else run / "export" / f"{path.stem}_step{info.step}{suffix}"
-    meta_path = out.with_name(out.name + ".json")
+    meta_path = metadata_path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write, run_file = WRITERS[str(args.format)]
     probe = probe_observations(policy.obs_dim, info.obs_low, info.obs_high)

@@ -104,6 +104,34 @@ def test_rl_eval_refuses_a_file_that_is_not_a_checkpoint(tmp_path):
     assert not (tmp_path / "eval").exists()
 
 
+def test_out_replaces_only_what_rl_eval_wrote(cheetah_run, tmp_path):
+    """out= naming the run's own eval.csv or a checkpoint, a .mp4 out= with video=true (the JSON and the video
+    would be one file), or a JSON whose <stem>.mp4 is someone else's: one line, every file as it was. A rerun to
+    the same out= replaces its own JSON and video."""
+    foreign_video = tmp_path / "clip.mp4"
+    foreign_video.write_bytes(b"someone's video")
+    cases = [
+        ([f"out={cheetah_run / 'eval.csv'}"], "exists and is not an rl-eval result"),
+        ([f"out={cheetah_run / 'checkpoints' / 'last.pt'}"], "exists and is not an rl-eval result"),
+        (["video=true", f"out={tmp_path / 'scores.mp4'}"], "the video would be written to the same file"),
+        (["video=true", f"out={tmp_path / 'clip.json'}"], f"the video would replace {foreign_video}"),
+    ]
+    files = [cheetah_run / "eval.csv", cheetah_run / "checkpoints" / "last.pt", foreign_video]
+    before = {path: path.read_bytes() for path in files}
+    for args, message in cases:
+        result = rl_eval(f"run={cheetah_run}", "episodes=1", *args)
+        assert result.returncode == 2, (args, result.stderr)
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], result.stderr
+    assert {path: path.read_bytes() for path in files} == before
+    assert not (tmp_path / "scores.mp4").exists() and not (tmp_path / "clip.json").exists()
+    for _ in range(2):  # the second run replaces the first one's JSON and mp4
+        result = rl_eval(f"run={cheetah_run}", "episodes=1", "video=true", "video_size=32",
+                         f"out={tmp_path / 'again.json'}")
+        assert result.returncode == 0, result.stderr
+    assert json.loads((tmp_path / "again.json").read_text())["video"] == str(tmp_path / "again.mp4")
+
+
 def test_rl_eval_in_a_real_process(cheetah_run, tmp_path):
     result = subprocess.run([str(RL_EVAL), f"run={cheetah_run}", "episodes=1", f"out={tmp_path / 's.json'}"],
                             capture_output=True, text=True, timeout=300)

@@ -208,6 +208,28 @@ def test_bad_input_is_one_line_and_writes_nothing(runs, tmp_path, monkeypatch):
     assert list((tmp_path / "out").iterdir()) == []
 
 
+def test_out_replaces_only_what_rl_export_wrote(runs, tmp_path):
+    """out= naming the run's own eval.csv, a checkpoint, or a name whose <out>.json is another file: one line,
+    every file as it was. A rerun to the same out= replaces its own earlier export."""
+    run = runs("td3", True)
+    foreign_json = tmp_path / "policy.json"
+    foreign_json.write_text("{}")
+    for out, message in ((run / "eval.csv", "exists and is not a file rl-export wrote"),
+                         (run / "checkpoints" / "last.pt", "exists and is not a file rl-export wrote"),
+                         (tmp_path / "policy", f"its metadata would replace {foreign_json}")):
+        before = {p: p.read_bytes() for p in (out, foreign_json) if p.exists()}
+        result = export_cli(f"run={run}", "format=torchscript", f"out={out}")
+        assert result.returncode == 2, (out, result.stderr)
+        assert result.stderr.count("\n") == 1 and message in result.stderr, result.stderr
+        assert {p: p.read_bytes() for p in before} == before
+    assert not (run / "eval.csv.json").exists() and not (run / "checkpoints" / "last.pt.json").exists()
+    assert not (tmp_path / "policy").exists()
+    again = tmp_path / "again.pt"
+    for _ in range(2):  # a rerun may replace what rl-export itself wrote there
+        result = export_cli(f"run={run}", "format=torchscript", f"out={again}")
+        assert result.returncode == 0, result.stderr
+
+
 @pytest.mark.slow
 def test_rl_export_in_a_real_process(runs, tmp_path):
     run = runs("sac", False)
