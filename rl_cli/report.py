@@ -247,8 +247,8 @@ def report(paths: list[Path], out: Path | None, confidence: float = 0.95, resamp
         if len(paths) != 1:
             raise ConfigError("several paths given: pass --out DIR for the report")
         out = Path(paths[0])
+    all_runs = find_runs(paths)  # first: a path that is a file is named as such, not as a bad --out
     check_out_dir(out)
-    all_runs = find_runs(paths)
     if not any(r.eval_steps and not r.mixed for r in all_runs):
         raise ConfigError(f"{', '.join(map(str, paths))}: no run has an evaluation row yet")
     return write_report(all_runs, out, confidence, resamples, normalize=normalize)

@@ -150,6 +150,8 @@ def find_runs(paths: list[Path]) -> list[RunRecord]:
     for path in map(Path, paths):
         if not path.exists():
             raise ConfigError(f"{path}: no such directory")
+        if not path.is_dir():
+            raise ConfigError(f"{path} is a file: give run directories, or a sweep directory that holds them")
         found = [path] if is_run_dir(path) else sorted(p.parent for p in path.rglob("eval.csv") if is_run_dir(p.parent))
         if not found:
             raise ConfigError(f"{path}: holds no run directory (eval.csv beside .hydra/config.yaml)")

@@ -121,6 +121,7 @@ def test_unfinished_and_uneven_runs_are_named_in_warnings(tmp_path):
     (["{empty}", "{empty}"], "pass --out DIR"),
     (["{empty}", "--confidence", "1.5"], "--confidence=1.5"),
     (["{bad}"], "eval.csv: line 2"),
+    (["{bad}/eval.csv"], "eval.csv is a file: give run directories"),  # not reported as a bad --out
 ])
 def test_rl_report_bad_input_is_one_line(tmp_path, args, needle):
     (tmp_path / "empty").mkdir()
