@@ -217,7 +217,7 @@ class Checkpointer:
         """step_<N>.pt files, newest first."""
         if not self.dir.is_dir():
             return []
-        found = [(int(m.group(1)), p) for p in self.dir.iterdir() if (m := _STEP_FILE.match(p.name))]
+        found = [(step, p) for p in self.dir.iterdir() if (step := step_of(p)) is not None]
         return [p for _, p in sorted(found, reverse=True)]
 
     def candidates(self) -> list[Path]:
@@ -255,7 +255,19 @@ class Checkpointer:
                 raise CheckpointError(f"replay buffer {buffer_file} is damaged: not a replay buffer state")
             check_buffer_tie(Path(path), state, buffer_file, buffer)
             buffer = {k: v for k, v in buffer.items() if k != TIE_KEY}
-        return Resumable(path, state, buffer, source_run=Path(path).parent.parent)
+        return Resumable(path, state, buffer, source_run=owning_run(Path(path)))
+
+
+def owning_run(checkpoint: Path) -> Path | None:
+    """The run directory a checkpoint belongs to: the one above its checkpoints/ folder. A file kept anywhere else
+    has none, so no other directory's logs are taken for its history."""
+    return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else None
+
+
+def step_of(path: Path) -> int | None:
+    """N of a step_<N>.pt file."""
+    match = _STEP_FILE.match(path.name)
+    return int(match.group(1)) if match else None
 
 
 def resolve_resume(resume: str | None, run_dir: Path, checkpointer: Checkpointer) -> Resumable | None:
@@ -275,4 +287,11 @@ def resolve_resume(resume: str | None, run_dir: Path, checkpointer: Checkpointer
         if found is None:
             raise CheckpointError(f"resume={resume}: no checkpoints/step_*.pt in that directory")
         return found
-    return checkpointer.open(target)
+    resumable = checkpointer.open(target)
+    if target.parent.resolve() == checkpointer.dir.resolve():
+        later = [p for p in checkpointer.history() if (step_of(p) or 0) > resumable.step]
+        if later:  # the run went on past this checkpoint here: continuing it here would mix two histories
+            raise CheckpointError(f"resume={resume} is step {resumable.step}, but this run directory already went "
+                                  f"on to {later[0].name}: continuing an earlier checkpoint here would mix two "
+                                  "histories (and cut the later logs); give a new hydra.run.dir to branch from it")
+    return resumable

@@ -62,15 +62,16 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
     clean_temp_files(run_dir)
     resumable = resolve_resume(cfg.resume, run_dir, build_checkpointer(cfg, run_dir))
     existing = existing_run_files(run_dir)
-    other_source = resumable is not None and resumable.source_run is not None and \
-        resumable.source_run.resolve() != run_dir.resolve()
+    # a checkpoint of another run, or one kept outside any run's checkpoints/ folder (no logs come with it)
+    other_source = resumable is not None and (resumable.source_run is None
+                                              or resumable.source_run.resolve() != run_dir.resolve())
     if resumable is not None:
         check_resume_compatible(with_agent_target(resumable.state["config"]),
                                 OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
         if other_source and existing:
             raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): continue "
-                              f"{resumable.source_run} into a new hydra.run.dir, or pass resume=auto to continue "
-                              "the run that is there")
+                              f"{resumable.source_run or resumable.path} into a new hydra.run.dir, or pass "
+                              "resume=auto to continue the run that is there")
     elif existing and cfg.resume != "auto":
         raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): pass resume=auto "
                           "to continue it, or give another hydra.run.dir")
@@ -95,8 +96,11 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
               f"({', '.join(existing)}) start clean", flush=True)
         start_logs_clean(run_dir)
     if resumable is not None:
-        if other_source:
+        if other_source and resumable.source_run is not None:
             copy_logs(resumable.source_run, run_dir)
+        elif other_source:
+            print(f"{resumable.path} is not in a run's checkpoints/ folder, so no logs come with it: this run's "
+                  f"logs start at step {resumable.step}", flush=True)
         print(f"resuming from {resumable.path} at step {resumable.step}", flush=True)
         if resumable.buffer is None:
             print("warning: that checkpoint holds no replay buffer: the resumed run starts with an empty one "

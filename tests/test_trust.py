@@ -145,6 +145,36 @@ def test_resume_of_another_run_into_a_new_directory_brings_its_logs(finished_run
     assert (tmp_path / "new" / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
 
 
+def test_resuming_an_earlier_checkpoint_into_its_own_run_is_refused(finished_run, tmp_path):
+    """The run went on past step 200 in this directory: continuing step 200 there would cut the later logs and leave
+    the later checkpoints to win pruning and resume=auto. Branching into a new directory is what is offered."""
+    run = copy_run(finished_run, tmp_path / "run")
+    before = snapshot(run)
+    earlier = run / "checkpoints" / "step_0000000200.pt"
+    one_error_line(rl_train(*TINY, "total_steps=600", f"resume={earlier}", f"hydra.run.dir={run}"),
+                   "is step 200, but this run directory already went on to step_0000000400.pt", code=2)
+    assert snapshot(run) == before
+    branch = rl_train(*TINY, "total_steps=400", f"resume={earlier}", f"hydra.run.dir={tmp_path / 'branch'}")
+    assert branch.returncode == 0, branch.stderr
+    assert (tmp_path / "branch" / "eval.csv").read_bytes() == (finished_run / "eval.csv").read_bytes()
+
+
+def test_a_checkpoint_kept_outside_a_run_brings_no_other_directorys_logs(finished_run, reference_600, tmp_path):
+    """A .pt copied into some folder has no run around it: the folder above is not taken for one."""
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    for name in ("step_0000000400.pt", "step_0000000400.buffer.pt"):
+        (kept / name).write_bytes((finished_run / "checkpoints" / name).read_bytes())
+    (tmp_path / "eval.csv").write_text("step,episodes,return_mean\n100,1,999.0\n")  # someone else's, beside it
+    result = rl_train(*TINY, "total_steps=600", f"resume={kept / 'step_0000000400.pt'}",
+                      f"hydra.run.dir={tmp_path / 'new'}")
+    assert result.returncode == 0, result.stderr
+    assert "no logs come with it: this run's logs start at step 400" in result.stdout
+    header, *rows = (reference_600 / "eval.csv").read_text().splitlines(keepends=True)
+    after_400 = [row for row in rows if int(row.split(",")[0]) > 400]
+    assert (tmp_path / "new" / "eval.csv").read_text() == header + "".join(after_400)
+
+
 def test_resume_auto_uses_a_valid_last_pt_when_the_step_files_are_gone(finished_run, reference_600, tmp_path):
     run = copy_run(finished_run, tmp_path / "run")
     for step_file in (run / "checkpoints").glob("step_*.pt"):
