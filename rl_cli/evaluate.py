@@ -213,13 +213,18 @@ def path_hash(path: Path) -> str:
     return hashlib.sha256(str(Path(path).resolve()).encode()).hexdigest()[:8]
 
 
-def result_stem(path: Path, run: Path, step: int, args: EvalArgs, seed: int) -> str:
-    """A name that says what was scored: the checkpoint (with its run's name when it is another run's), its step,
-    the episode count and the first seed. Scoring something else never overwrites an earlier result; another run
-    is named by its directory and a hash of its path, as two runs may share a directory name."""
+def checkpoint_name(path: Path, run: Path) -> str:
+    """The checkpoint's stem, with its run's name in front when it is not ``run``'s own: another run is named by its
+    directory and a hash of its path, as two runs may share a directory name (every sweep's 0_seed=0)."""
     owner = path.parent.parent if path.parent.name == "checkpoints" else path.parent
     prefix = "" if owner.resolve() == Path(run).resolve() else f"{owner.name}-{path_hash(owner)}_"
-    return f"{prefix}{path.stem}_step{step}_{args.episodes}ep_seed{seed}"
+    return f"{prefix}{path.stem}"
+
+
+def result_stem(path: Path, run: Path, step: int, args: EvalArgs, seed: int) -> str:
+    """A name that says what was scored: the checkpoint (with its run's name when it is another run's), its step,
+    the episode count and the first seed. Scoring something else never overwrites an earlier result."""
+    return f"{checkpoint_name(path, run)}_step{step}_{args.episodes}ep_seed{seed}"
 
 
 def exit_on_error(exc: Exception) -> None:

@@ -28,6 +28,7 @@ from rl_cli.errors import ConfigError
 from rl_cli.evaluate import (
     _finite_or_none,
     check_out_path,
+    checkpoint_name,
     exit_on_error,
     parse_key_values,
     read_small_json,
@@ -162,7 +163,8 @@ def export(args: ExportArgs) -> dict[str, Any]:
     policy = policy_from_checkpoint(path, "cpu")
     info = policy.info
     suffix = FORMATS[str(args.format)]
-    out = Path(args.out) if args.out is not None else run / "export" / f"{path.stem}_step{info.step}{suffix}"
+    default = run / "export" / f"{checkpoint_name(path, run)}_step{info.step}{suffix}"  # another run's: its name too
+    out = Path(args.out) if args.out is not None else default
     meta_path = metadata_path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     write, run_file = WRITERS[str(args.format)]

@@ -230,6 +230,23 @@ def test_out_replaces_only_what_rl_export_wrote(runs, tmp_path):
         assert result.returncode == 0, result.stderr
 
 
+def test_another_runs_checkpoint_gets_its_own_default_name(runs, tmp_path):
+    """run=A checkpoint=<B's last.pt>: the default file under A/export/ names B, so A's own export stays A's."""
+    own, other = runs("td3", True), runs("sac", False)
+    first = export_cli(f"run={own}", "format=torchscript")
+    assert first.returncode == 0, first.stderr
+    own_file = own / "export" / "last_step300.pt"
+    before = own_file.read_bytes()
+    second = export_cli(f"run={own}", f"checkpoint={other / 'checkpoints' / 'last.pt'}", "format=torchscript")
+    assert second.returncode == 0, second.stderr
+    assert own_file.read_bytes() == before
+    [named] = [p for p in (own / "export").glob("*_last_step300.pt")]
+    assert named.name.startswith(f"{other.name}-") and json.loads(Path(f"{named}.json").read_text())["algo"] == "sac"
+    for path in (own / "export").iterdir():  # the module's runs are shared: leave A as the other tests expect it
+        path.unlink()
+    (own / "export").rmdir()
+
+
 @pytest.mark.slow
 def test_rl_export_in_a_real_process(runs, tmp_path):
     run = runs("sac", False)
