@@ -12,7 +12,6 @@ import os
 import random
 import re
 import sys
-import tempfile
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from rl_cli.atomic import temp_beside
 from rl_cli.errors import CheckpointError, WriteError
 
 FORMAT = "rl_cli-checkpoint-1"
@@ -41,9 +41,9 @@ def save_atomic(state: dict[str, Any], path: Path) -> None:
     """Write to a temp file in the same directory, fsync, then rename: a reader never sees a partial file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = temp_beside(path)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with open(tmp, "wb") as f:
             torch.save(state, f)
             f.flush()
             os.fsync(f.fileno())

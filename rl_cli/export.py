@@ -16,7 +16,6 @@ import importlib
 import json
 import os
 import sys
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from rl_cli.atomic import temp_beside
 from rl_cli.errors import ConfigError
 from rl_cli.evaluate import (
     _finite_or_none,
@@ -141,16 +141,6 @@ def probe_observations(obs_dim: int, info_low: list[float], info_high: list[floa
     bounded = np.isfinite(low) & np.isfinite(high)
     obs[:, bounded] = rng.uniform(low[bounded], high[bounded], size=(64, int(bounded.sum())))
     return obs.astype(np.float32)
-
-
-def temp_beside(path: Path) -> Path:
-    """An empty temp file in the target's directory (so the final rename is atomic), with the umask's mode."""
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(name, 0o666 & ~umask)
-    return Path(name)
 
 
 def export(args: ExportArgs) -> dict[str, Any]:

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import csv
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from omegaconf import OmegaConf
 
+from rl_cli.atomic import temp_beside
 from rl_cli.errors import ConfigError
 
 INDEX_FIELDS = ("job", "status", "last_eval_step", "total_steps", "final_return", "overrides", "dir", "error", "log")
@@ -219,10 +219,13 @@ def write_sweep_index(sweep_dir: Path) -> Path | None:
     if not rows:
         return None
     index = Path(sweep_dir) / "index.csv"
-    with tempfile.NamedTemporaryFile("w", dir=sweep_dir, prefix=".index.", suffix=".tmp", delete=False,
-                                     newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=INDEX_FIELDS, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(handle.name, index)
+    temp = temp_beside(index)
+    try:
+        with open(temp, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=INDEX_FIELDS, lineterminator="\n")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(temp, index)
+    finally:
+        temp.unlink(missing_ok=True)
     return index

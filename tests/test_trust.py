@@ -265,6 +265,19 @@ def test_a_tagged_checkpoint_with_the_wrong_structure_is_one_line(damage, finish
     one_error_line(rl_eval(f"checkpoint={bad}"), str(bad) if "actor" not in damage else "does not fit")
 
 
+def test_checkpoints_get_the_mode_the_umask_gives_like_every_other_file(tmp_path):
+    """Written through a temp file and renamed, checkpoints had mkstemp's 0600 (unreadable to the user's group
+    on a shared machine) while the logs beside them had the umask's mode."""
+    old = os.umask(0o027)
+    try:
+        assert rl_train(*TINY, f"hydra.run.dir={tmp_path / 'run'}").returncode == 0
+    finally:
+        os.umask(old)
+    modes = {p.name: p.stat().st_mode & 0o777 for p in (tmp_path / "run" / "checkpoints").iterdir()}
+    assert set(modes) >= {"last.pt", "best.pt", "step_0000000400.pt", "step_0000000400.buffer.pt"}
+    assert set(modes.values()) == {0o640} and (tmp_path / "run" / "eval.csv").stat().st_mode & 0o777 == 0o640
+
+
 def test_disk_full_during_a_checkpoint_keeps_the_previous_one_valid(finished_run, tmp_path):
     run = copy_run(finished_run, tmp_path / "run")
     before = {p.name: p.read_bytes() for p in (run / "checkpoints").iterdir()}
