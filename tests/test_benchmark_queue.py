@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import shutil
+import subprocess
 import sys
 from types import SimpleNamespace
 
@@ -193,3 +194,23 @@ def test_a_run_recorded_only_on_another_cpu_kind_is_scaled_to_this_one(bench, mo
     assert minutes == pytest.approx(30.0) and "another CPU kind" in source
     ledger["c"] = row(queue[0], "vm (Fast-AVX2)", 50)
     assert run.estimated_minutes(queue[1], ledger) == (pytest.approx(50.0), "recorded running time of 1 run(s)")
+
+
+def test_a_pid_file_whose_pid_is_now_another_process_names_no_driver(bench):
+    """driver.pid outlives its driver; if its pid now belongs to an unrelated process (here: a sleep), --pause
+    must not stop that process's group."""
+    (bench / "sweep").mkdir()
+    other = subprocess.Popen(["sleep", "30"])
+    try:
+        (bench / "sweep" / "driver.pid").write_text(f"{other.pid}\n")
+        assert run.driver_pid() is None
+        driver = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)", "run.py", "--drive"])
+        try:
+            (bench / "sweep" / "driver.pid").write_text(f"{driver.pid}\n")
+            assert run.driver_pid() == driver.pid
+        finally:
+            driver.kill()
+            driver.wait()
+    finally:
+        other.kill()
+        other.wait()

@@ -300,7 +300,19 @@ def driver_pid() -> int | None:
         os.kill(pid, 0)
     except ProcessLookupError:
         return None
-    return pid
+    return pid if is_driver(pid) else None
+
+
+def is_driver(pid: int) -> bool:
+    """Whether pid is a driver (run.py --drive): a pid file outlives its driver, and the pid may be reused by an
+    unrelated process, which --pause would then stop. Where /proc is missing the pid is taken at its word."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except FileNotFoundError:
+        return not Path("/proc/self").exists()
+    except OSError:
+        return True
+    return b"--drive" in argv and any(arg.endswith(b"run.py") for arg in argv)
 
 
 def git_commit() -> str:
