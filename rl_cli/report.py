@@ -230,10 +230,31 @@ def write_markdown(rows: list[dict[str, object]], notes: list[str], runs: list[R
     path.write_text("\n".join(lines) + "\n")
 
 
+REPORT_FILES = ("report.md", "report.csv", "curves.png", "aggregate.csv", "aggregate.png")
+
+
+def written_by_report(path: Path) -> bool:
+    """Whether a file named like one of the report's is one rl-report wrote (its first line or PNG metadata)."""
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(4096)
+    except OSError:
+        return False
+    first = head.split(b"\n", 1)[0].decode("utf-8", "replace")
+    if path.suffix == ".png":
+        return head.startswith(b"\x89PNG") and b"Matplotlib" in head
+    return first == "# rl-report" or first.startswith((",".join(TABLE_FIELDS[:3]), ",".join(AGGREGATE_FIELDS[:3])))
+
+
 def check_out_dir(out: Path) -> None:
-    """--out must be a directory that exists or can be made, and can be written."""
+    """--out must be a directory that exists or can be made, and can be written, and where it holds a file named
+    like the report's (report.md, ...), that file must be an earlier report's: someone's own is never replaced."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} is a file, not a directory")
+    for name in REPORT_FILES:
+        if (out / name).exists() and not written_by_report(out / name):
+            raise ConfigError(f"--out {out} holds a {name} that rl-report did not write: it was left as it is; "
+                              "give another --out")
     try:
         check_can_write(out, "--out ")
     except RunDirError as exc:

@@ -144,3 +144,32 @@ def test_legend_label_wraps_long_variants_at_spaces_and_keeps_every_override():
     assert all(len(line) <= 44 for line in lines)
     assert label.replace("\n", " ") == f"{variant} (n=3)"
     assert legend_label("td3", 2) == "td3 (n=2)"
+
+
+@pytest.mark.parametrize("name", ["report.md", "report.csv", "curves.png", "aggregate.csv", "aggregate.png"])
+def test_out_never_replaces_or_removes_a_file_rl_report_did_not_write(tmp_path, name):
+    """--out docs/ that holds the user's own report.md (or any name the report uses): one line, the file kept.
+    The single-task report would otherwise also have deleted an aggregate.csv/png there as stale."""
+    run = make_run(tmp_path / "runs" / "a", "td3", "Hopper-v5", 0, [1000, 2000], [1.0, 2.0])
+    out = tmp_path / "docs"
+    out.mkdir()
+    (out / name).write_bytes(b"the user's own notes\n")
+    result = report_cli(str(run), "--out", str(out))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"holds a {name} that rl-report did not write" in lines[0], result.stderr
+    assert sorted(p.name for p in out.iterdir()) == [name] and (out / name).read_bytes() == b"the user's own notes\n"
+
+
+def test_a_report_rewritten_into_its_own_directory_replaces_its_files(tmp_path):
+    """One task (with an aggregate), then two without references (none): the second report replaces the first
+    one's files and removes its aggregate, which would no longer match the runs."""
+    hopper = make_run(tmp_path / "runs" / "a", "td3", "Hopper-v5", 0, [1000, 2000], [1.0, 2.0])
+    cheetah = make_run(tmp_path / "runs" / "b", "td3", "HalfCheetah-v5", 0, [1000, 2000], [3.0, 4.0])
+    out = tmp_path / "docs"
+    assert report_cli(str(hopper), "--out", str(out)).returncode == 0
+    assert (out / "aggregate.csv").exists() and (out / "aggregate.png").exists()
+    result = report_cli(str(hopper), str(cheetah), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["curves.png", "report.csv", "report.md"]
+    assert sorted(row["env"] for row in read_csv(out / "report.csv")) == ["HalfCheetah-v5", "Hopper-v5"]
