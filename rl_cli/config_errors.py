@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from hydra.errors import HydraException
+from hydra.errors import HydraException, OverrideParseException
 from omegaconf.errors import OmegaConfBaseException
 
 from rl_cli.errors import CheckpointError, ConfigError, RunDirError
@@ -52,6 +52,19 @@ def _composition_message(text: str) -> str:
     return message
 
 
+def _override_parse_message(exc: OverrideParseException) -> str:
+    """The override Hydra could not parse, named, with its grammar's reason. A value holding '=' (a sweep job's
+    directory such as 0_seed=0, given to resume= or run=) is the common case: it parses once quoted."""
+    lines = [line.strip() for line in exc.message.splitlines()
+             if line.strip() and not line.startswith(("See https://", "Error parsing override"))]
+    reason = "; ".join(line.split(" expecting {")[0] for line in lines) or "cannot be parsed"
+    key, _, value = exc.override.partition("=")
+    if "=" in value and not value.startswith(("'", '"')):
+        return (f"{exc.override}: a value holding '=' needs quotes inside the argument: '{key}=\"{value}\"' "
+                f"(Hydra's override grammar: {reason})")
+    return f"{exc.override}: {reason} (Hydra's override grammar: https://hydra.cc/docs/advanced/override_grammar/basic)"
+
+
 def _hydra_hint(chain: list[BaseException]) -> str:
     """Hydra's own advice on an override (e.g. 'To append to your config use +env.kwargs.foo=1'), kept."""
     for e in chain:
@@ -66,6 +79,9 @@ def format_config_error(exc: BaseException) -> str:
     for e in chain:
         if isinstance(e, ConfigError | CheckpointError | RunDirError):
             return str(e)
+    for e in chain:
+        if isinstance(e, OverrideParseException):
+            return _override_parse_message(e)
     for e in chain:
         key = getattr(e, "full_key", None)
         if isinstance(e, OmegaConfBaseException) and key:

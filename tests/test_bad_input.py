@@ -57,7 +57,10 @@ CASES = [
     (["checkpoint.keep=0"], "checkpoint.keep"),
     (["algo.target_noise=-1"], "algo.target_noise"),
     (["seed=abc"], "seed"),
-    (["algo.tau=[1"], "no viable alternative"),
+    (["algo.tau=[1"], "algo.tau=[1: no viable alternative"),
+    (["seed=1)"], "seed=1): extraneous input ')'"),
+    # a sweep job's directory (0_seed=0) given to resume=: Hydra's grammar needs the value quoted; say how
+    (["resume=/sweep/0_seed=0"], """needs quotes inside the argument: 'resume="/sweep/0_seed=0"'"""),
 ]
 
 
