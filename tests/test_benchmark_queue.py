@@ -7,6 +7,8 @@ import importlib.util
 import shutil
 import subprocess
 import sys
+import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -206,6 +208,10 @@ def test_a_pid_file_whose_pid_is_now_another_process_names_no_driver(bench):
         assert run.driver_pid() is None
         driver = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)", "run.py", "--drive"])
         try:
+            cmdline = Path(f"/proc/{driver.pid}/cmdline")
+            deadline = time.monotonic() + 10
+            while b"--drive" not in cmdline.read_bytes() and time.monotonic() < deadline:
+                time.sleep(0.01)  # until the child has exec'd: before that its cmdline is pytest's
             (bench / "sweep" / "driver.pid").write_text(f"{driver.pid}\n")
             assert run.driver_pid() == driver.pid
         finally:
@@ -214,3 +220,20 @@ def test_a_pid_file_whose_pid_is_now_another_process_names_no_driver(bench):
     finally:
         other.kill()
         other.wait()
+
+
+def test_a_local_run_that_differs_from_its_record_never_replaces_it(bench, capsys):
+    """The cell run again here (another CPU or commit gives other last bits): the committed record stays."""
+    cell = cells(("td3", "hopper", 0, 40))[0]
+    recorded = cell.record.read_text()
+    header, *rows = recorded.splitlines(keepends=True)
+    (cell.run_dir / ".hydra").mkdir(parents=True)
+    (cell.run_dir / ".hydra" / "config.yaml").write_text(
+        "algo: {name: td3}\nenv: {id: Hopper-v5}\nseed: 0\ntotal_steps: 300000\n")
+    step, episodes, _, *rest = rows[-1].rstrip("\n").split(",")
+    changed = ",".join([step, episodes, "1.5", *rest]) + "\n"
+    (cell.run_dir / "eval.csv").write_text(header + "".join(rows[:-1]) + changed)
+    assert run.read_ledger().get(cell.record.name) is None
+    assert run.collect_local([cell]) == []
+    assert cell.record.read_text() == recorded
+    assert "differs from its record" in capsys.readouterr().err

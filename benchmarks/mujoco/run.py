@@ -463,7 +463,10 @@ def ledger_row(cell: Cell, run) -> dict[str, str]:
 
 
 def collect_local(cells: list[Cell]) -> list[str]:
-    """Copy each finished local run's eval.csv to its record and note it in the ledger; returns what was added."""
+    """Copy each finished local run's eval.csv to its record and note it in the ledger; returns what was added.
+
+    A record is never replaced: a local run that differs from its cell's record (the cell run again, on another
+    machine or commit) is named in a warning and left where it is."""
     sys.path.insert(0, str(REPO))
     from rl_cli.runs import is_run_dir, read_run
 
@@ -476,7 +479,12 @@ def collect_local(cells: list[Cell]) -> list[str]:
         if run.status != "finished" or run.mixed:
             continue
         text = (cell.run_dir / "eval.csv").read_text()
-        if cell.record.is_file() and cell.record.read_text() == text and cell.record.name in ledger:
+        if cell.record.is_file() and cell.record.read_text() != text:
+            print(f"warning: {cell.label()}: the finished run {cell.run_dir} differs from its record "
+                  f"{cell.record.relative_to(REPO) if cell.record.is_relative_to(REPO) else cell.record}: the "
+                  "record is kept (remove it by hand to record this run instead)", file=sys.stderr)
+            continue
+        if cell.record.is_file() and cell.record.name in ledger:
             continue
         RECORDS.mkdir(parents=True, exist_ok=True)
         cell.record.write_text(text)
