@@ -6,7 +6,7 @@ VENV        ?= .venv
 TORCH_SPEC  ?= torch==2.13.0
 TORCH_INDEX ?=
 EXTRAS      ?= dev
-TRAIN_ARGS  ?= experiment=quickstart
+TRAIN_ARGS  ?=
 PYTEST_ARGS ?=
 # the tests run in this many pytest-xdist processes (2 fills this project's 2-core machine; 0 runs them in one);
 # worksteal lets an idle worker take tests queued on the busy one
@@ -37,7 +37,7 @@ $(STAMP): pyproject.toml | system-deps
 	touch $@
 
 train: venv
-	$(BIN)/rl-train $(TRAIN_ARGS)
+	$(BIN)/rl-train experiment=quickstart $(TRAIN_ARGS)
 
 test: venv
 	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal $(PYTEST_ARGS)

@@ -92,7 +92,7 @@ class Policy:
         return self.info.obs_shape[0]
 
     def __call__(self, obs: Any) -> np.ndarray:
-        x = np.asarray(obs, dtype=np.float32)
+        x = np.array(obs, dtype=np.float32)  # a copy: reversed (negative strides) and read-only arrays work too
         if x.ndim not in (1, 2) or x.shape[-1] != self.obs_dim:
             raise ValueError(f"observation of shape {x.shape}: expected ({self.obs_dim},) or (batch, {self.obs_dim})")
         with torch.inference_mode():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -245,6 +246,23 @@ def test_another_runs_checkpoint_gets_its_own_default_name(runs, tmp_path):
     for path in (own / "export").iterdir():  # the module's runs are shared: leave A as the other tests expect it
         path.unlink()
     (own / "export").rmdir()
+
+
+def test_load_policy_takes_any_numpy_layout(runs):
+    """Reversed (negative strides), strided, Fortran-ordered and read-only arrays give the same actions as a plain
+    C-ordered copy, with no warning."""
+    policy = rl_cli.load_policy(runs("td3", True))
+    obs = observations(8)
+    expected = policy(np.ascontiguousarray(obs))
+    frozen = obs.copy()
+    frozen.flags.writeable = False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.array_equal(policy(obs[::-1]), expected[::-1])
+        assert np.array_equal(policy(obs[0][::-1][::-1]), expected[0])
+        assert np.array_equal(policy(np.asfortranarray(obs)), expected)
+        assert np.array_equal(policy(np.repeat(obs, 2, axis=0)[::2]), expected)
+        assert np.array_equal(policy(frozen), expected)
 
 
 @pytest.mark.slow
