@@ -86,6 +86,17 @@ def stopped_sweep_summary() -> SweepSummary | None:
     return _summarise(sweep_dir)
 
 
+def failed_sweep_summary() -> SweepSummary | None:
+    """The summary of a sweep whose sweeper raised after its jobs ran (Optuna's best trial when every trial
+    failed), so the jobs' failures are still listed; None when no job directory was made."""
+    if _watcher is None:
+        return None
+    sweep_dir = _watcher.sweep_dir
+    close_sweep_watcher()
+    summary = _summarise(sweep_dir)
+    return summary if sum(summary.counts.values()) else None
+
+
 def _refresh_index(sweep_dir: Any) -> Path | None:
     try:
         return write_sweep_index(Path(str(sweep_dir)))

@@ -194,6 +194,9 @@ def failure(exc: BaseException) -> tuple[int, str]:
         return 1, "error: out of memory (a smaller algo.buffer_size or algo.batch_size needs less)"
     if (line := _unwritable_run_dir(exc)) is not None:
         return 2, line
+    if isinstance(exc, ValueError) and "No trials are completed yet" in str(exc):  # Optuna's study.best_trial
+        return 1, ("error: no trial of the Optuna study completed (each one failed: see the jobs above), so it has "
+                   "no best trial and wrote no optimization_results.yaml")
     text = str(exc).strip().splitlines()
     return 1, (f"error: unexpected {type(exc).__name__}: {text[0] if text else ''} "
                "(HYDRA_FULL_ERROR=1 shows the traceback)")
@@ -301,6 +304,9 @@ def cli() -> None:
             pass
         except BaseException as exc:
             if signals.first_signal() is None or not callbacks.sweep_running():
+                summary = callbacks.failed_sweep_summary()  # the sweeper failed after its jobs: list them first
+                if summary is not None:
+                    print(summary.text(), flush=True)
                 _exit_for(exc)
             # a stopped sweep whose launcher then failed (a job killed after the grace period): sum it up below
         summary = callbacks.take_sweep_summary() or callbacks.stopped_sweep_summary()

@@ -294,6 +294,39 @@ def test_optuna_records_a_failed_trial_and_the_study_goes_on(tmp_path):
     assert best["best_value"] == pytest.approx(max(float(row["final_return"]) for row in finished))
 
 
+EVERY_TRIAL_FAILS = """\
+# @package _global_
+# two trials whose batch sizes fail validation (learning_starts=200 must cover one batch): no trial completes
+defaults:
+  - override /hydra/sweeper: optuna
+hydra:
+  sweeper:
+    direction: maximize
+    n_trials: 2
+    max_failure_rate: 1.0
+    params:
+      algo.batch_size: choice(100000, 200000)
+"""
+
+
+@HEAVY
+def test_an_optuna_study_whose_every_trial_fails_still_lists_them(tmp_path):
+    """Optuna's best_trial raises when no trial completed, so the end-of-sweep summary never came: the jobs'
+    failures are listed before the one error line, and the exit is 1."""
+    (tmp_path / "conf" / "hparams_search").mkdir(parents=True)
+    (tmp_path / "conf" / "hparams_search" / "all_fail.yaml").write_text(EVERY_TRIAL_FAILS)
+    tiny = [o for o in SWEEP_TINY if not o.startswith("algo.batch_size=")]
+    result = run_cli(["--config-dir", str(tmp_path / "conf"), "-m", "hparams_search=all_fail", *tiny], cwd=tmp_path)
+    sweep = _sweep_dir(tmp_path)
+    assert result.returncode == 1, result.stderr[-3000:]
+    assert f"sweep: 2 jobs: 2 failed; index: {sweep / 'index.csv'}" in result.stdout, result.stdout[-3000:]
+    assert result.stdout.count("failed: error: learning_starts=200 is not allowed") == 2, result.stdout[-3000:]
+    assert result.stderr.strip().splitlines()[-1] == (
+        "error: no trial of the Optuna study completed (each one failed: see the jobs above), so it has no best "
+        "trial and wrote no optimization_results.yaml")
+    assert "Traceback" not in result.stdout + result.stderr
+
+
 def test_a_sequential_sweep_of_all_three_algorithms_runs_every_job_after_a_failed_one(tmp_path):
     result = run_cli(["-m", "algo=ddpg,td3,sac", "seed=0,-1", *SWEEP_TINY], cwd=tmp_path)
     sweep = _sweep_dir(tmp_path)
