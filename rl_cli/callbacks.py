@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,7 +17,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from rl_cli import signals
-from rl_cli.runs import sweep_rows, write_sweep_index
+from rl_cli.runs import FAILURE_FILE, REFUSED_FILE, STOP_FILE, sweep_rows, write_sweep_index
 from rl_cli.sweepstop import SweepWatcher
 
 
@@ -30,7 +32,7 @@ class SweepSummary:
 
     @property
     def failed(self) -> int:
-        return self.counts["failed"] + self.counts["unreadable"] + self.counts["mixed"]
+        return sum(self.counts[status] for status in FAILED_STATUSES)
 
     def text(self) -> str:
         total = sum(self.counts.values())
@@ -45,8 +47,15 @@ class SweepSummary:
         return "\n".join(lines)
 
 
+FAILED_STATUSES = ("failed", "refused", "unreadable", "mixed")
+# A job directory is this sweep's when one of these was written since the sweep began (less a margin for the clock
+# of a shared file system): a sweep into a used directory sums up its own jobs, not the earlier ones there.
+JOB_FILES = (".hydra/config.yaml", FAILURE_FILE, REFUSED_FILE, STOP_FILE, "eval.csv", "train.csv")
+CLOCK_MARGIN_S = 2.0
+
 _last_summary: SweepSummary | None = None
 _watcher: SweepWatcher | None = None  # the running sweep's (this process is its parent)
+_started_at: float | None = None  # when it began (time.time())
 
 
 def take_sweep_summary() -> SweepSummary | None:
@@ -67,13 +76,25 @@ def close_sweep_watcher() -> None:
         _watcher = None
 
 
+def written_since(job_dir: Path, since: float) -> bool:
+    """Whether this job directory was written by a sweep that began at ``since``."""
+    for name in JOB_FILES:
+        with contextlib.suppress(OSError):
+            if (job_dir / name).stat().st_mtime >= since - CLOCK_MARGIN_S:
+                return True
+    return False
+
+
 def _summarise(sweep_dir: Path) -> SweepSummary:
+    """This sweep's jobs by status (the index lists every job directory there, earlier sweeps' too)."""
     index = _refresh_index(sweep_dir)
     try:
         rows = sweep_rows(sweep_dir)
     except Exception:
         rows = []
-    failures = [row for row in rows if row["status"] in ("failed", "unreadable", "mixed")]
+    if _started_at is not None:
+        rows = [row for row in rows if written_since(sweep_dir / row["dir"], _started_at)]
+    failures = [row for row in rows if row["status"] in FAILED_STATUSES]
     return SweepSummary(index, Counter(row["status"] for row in rows), failures, signals.first_signal())
 
 
@@ -114,8 +135,9 @@ class SweepIndex(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         """This process is the sweep's parent: a signal from now on stops the whole sweep (rl_cli.sweepstop)."""
-        global _watcher
+        global _watcher, _started_at
         close_sweep_watcher()
+        _started_at = time.time()
         _watcher = SweepWatcher(Path(str(config.hydra.sweep.dir)))
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:

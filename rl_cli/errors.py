@@ -19,6 +19,11 @@ class RunDirError(RuntimeError):
     """The run directory cannot be used as asked (in use, holds another run, cannot be written); one line."""
 
 
+class RunDirRefused(RunDirError):
+    """The run directory is another run's (it holds one, or a live rl-train holds its lock): nothing was written
+    there. A sweep job refused this way says so in the sweep's index without calling that run failed."""
+
+
 class WriteError(OSError):
     """A file could not be written (disk full, a size limit, read-only); the message is one complete line."""
 

@@ -19,7 +19,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rl_cli.errors import RunDirError
+from rl_cli.errors import RunDirError, RunDirRefused
 
 LOCK_NAME = ".rl_cli.lock"
 LOG_FILES = ("train.csv", "eval.csv")
@@ -46,7 +46,7 @@ class RunDirLock:
         except BlockingIOError:
             owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
             os.close(fd)
-            raise RunDirError(f"hydra.run.dir={self.run_dir} is in use by another rl-train (pid {owner}): wait for "
+            raise RunDirRefused(f"hydra.run.dir={self.run_dir} is in use by another rl-train (pid {owner}): wait for "
                               "it to end, or give another hydra.run.dir") from None
         except OSError as exc:  # a filesystem without locks (some network mounts): go on unprotected
             if exc.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS):

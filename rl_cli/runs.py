@@ -22,6 +22,9 @@ INDEX_FIELDS = ("job", "status", "last_eval_step", "total_steps", "final_return"
 FAILURE_FILE = "error.txt"
 # A sweep job stopped by a signal leaves this file: where it stopped and its checkpoint (removed when it resumes).
 STOP_FILE = "stopped.txt"
+# A sweep job refused because its directory holds another run (a rerun without resume=auto) leaves this instead of
+# error.txt: the run there keeps its own status in the index, beside the refusal.
+REFUSED_FILE = "refused.txt"
 
 
 @dataclass
@@ -167,16 +170,16 @@ def _job_number(path: Path) -> int:
     return int(head) if head.isdigit() else -1
 
 
-def write_failure(job_dir: Path, line: str, details: str) -> Path:
-    """error.txt in a failed job's directory: the one-line error first, then the traceback."""
-    path = Path(job_dir) / FAILURE_FILE
+def write_failure(job_dir: Path, line: str, details: str, name: str = FAILURE_FILE) -> Path:
+    """error.txt (or refused.txt) in a failed job's directory: the one-line error first, then the traceback."""
+    path = Path(job_dir) / name
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(f"{line}\n\n{details}")
     return path
 
 
 def is_job_dir(path: Path) -> bool:
-    return (path / ".hydra" / "config.yaml").is_file() or (path / FAILURE_FILE).is_file()
+    return any((path / name).is_file() for name in (".hydra/config.yaml", FAILURE_FILE, REFUSED_FILE))
 
 
 def index_row(path: Path) -> dict[str, Any]:
@@ -193,7 +196,10 @@ def index_row(path: Path) -> dict[str, Any]:
             row.update(status="mixed" if run.mixed else run.status, last_eval_step=run.last_step, final_return=final)
     except ConfigError as exc:
         row.update(status="unreadable", error=str(exc))
-    if failure.is_file():
+    if (path / REFUSED_FILE).is_file():  # the latest attempt was refused; the run there shows its return
+        first = (path / REFUSED_FILE).read_text(errors="replace").split("\n", 1)[0]
+        row.update(status="refused", error=first, log=f"{path.name}/{REFUSED_FILE}")
+    elif failure.is_file():
         first = failure.read_text(errors="replace").split("\n", 1)[0]
         row.update(status="failed", error=first, log=f"{path.name}/{FAILURE_FILE}")
     elif (path / STOP_FILE).is_file():

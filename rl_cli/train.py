@@ -21,11 +21,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from rl_cli import callbacks, signals
 from rl_cli.config_errors import format_config_error, is_config_error
-from rl_cli.errors import CheckpointError, Diverged, RunDirError, WriteError
+from rl_cli.errors import CheckpointError, Diverged, RunDirError, RunDirRefused, WriteError
 from rl_cli.launchers import threads_for_job
 from rl_cli.paths import CONF_DIR
 from rl_cli.rundir import RunDirLock, clean_temp_files, copy_logs, existing_run_files, start_logs_clean
-from rl_cli.runs import FAILURE_FILE, STOP_FILE, write_failure
+from rl_cli.runs import FAILURE_FILE, REFUSED_FILE, STOP_FILE, write_failure
 from rl_cli.schema import check_resume_compatible, register_schemas, validate, with_agent_target
 from rl_cli.signals import GracefulStop, StopRequested, SweepStopped
 from rl_cli.sweepstop import JobGuard
@@ -69,11 +69,11 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
         check_resume_compatible(with_agent_target(resumable.state["config"]),
                                 OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
         if other_source and existing:
-            raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): continue "
+            raise RunDirRefused(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): continue "
                               f"{resumable.source_run or resumable.path} into a new hydra.run.dir, or pass "
                               "resume=auto to continue the run that is there")
     elif existing and cfg.resume != "auto":
-        raise RunDirError(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): pass resume=auto "
+        raise RunDirRefused(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): pass resume=auto "
                           "to continue it, or give another hydra.run.dir")
     if cfg.threads is None:
         threads, why = threads_for_job(_sweep_launcher())
@@ -89,8 +89,8 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
         raise
     # every check has passed: from here on the run directory is this run's to write
     _save_hydra_files(cfg, run_dir)
-    (run_dir / FAILURE_FILE).unlink(missing_ok=True)
-    (run_dir / STOP_FILE).unlink(missing_ok=True)
+    for record in (FAILURE_FILE, REFUSED_FILE, STOP_FILE):  # an earlier attempt's, in a sweep job's directory
+        (run_dir / record).unlink(missing_ok=True)
     if resumable is None and existing:
         print(f"resume=auto: no checkpoint in {run_dir / 'checkpoints'}: starting from step 0, and its old logs "
               f"({', '.join(existing)}) start clean", flush=True)
@@ -240,11 +240,13 @@ def _record_job_failure(cfg: DictConfig, exc: BaseException) -> FailedJob:
     if _show_tracebacks():
         traceback.print_exception(exc, file=sys.stderr)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    refused = isinstance(exc, RunDirRefused)  # the directory is another run's: its record stays as it is
     where = ""
     try:
-        if not (run_dir / ".hydra" / "config.yaml").exists():
+        if not refused and not (run_dir / ".hydra" / "config.yaml").exists():
             _save_hydra_files(cfg, run_dir)  # so the index can show the job's overrides
-        path = write_failure(run_dir, line, "".join(traceback.format_exception(exc)))
+        path = write_failure(run_dir, line, "".join(traceback.format_exception(exc)),
+                             REFUSED_FILE if refused else FAILURE_FILE)
         where = f" (details: {path})"
     except OSError:
         pass

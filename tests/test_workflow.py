@@ -85,6 +85,16 @@ def test_rerunning_a_sweep_with_resume_auto_continues_each_job_in_its_directory(
     assert first.returncode == 0, first.stderr[-2000:]
     names = sorted(p.name for p in sweep.iterdir() if p.is_dir())
     assert names == ["0_algo=td3", "1_algo=ddpg"]
+    finals = {row["dir"]: row["final_return"] for row in _index(sweep)}
+    before = {name: _files(sweep / name) for name in names}
+    # the same command again without resume=auto: each job is refused, and the runs there stay finished runs
+    refused = train_cli(*args)
+    assert refused.returncode == 1
+    assert f"sweep: 2 jobs: 2 refused; index: {sweep / 'index.csv'}" in refused.stdout, refused.stdout[-2000:]
+    assert {row["dir"]: (row["status"], row["final_return"]) for row in _index(sweep)} == \
+        {name: ("refused", final) for name, final in finals.items()}
+    for name in names:
+        assert _files(sweep / name) == {**before[name], "refused.txt": (sweep / name / "refused.txt").read_bytes()}
     # again, to continue: resume=auto, a longer run, other threads and logging
     again = train_cli(*[a for a in args if not a.startswith(("total_steps=", "threads=", "log.every="))],
                       "resume=auto", "total_steps=600", "threads=2", "log.every=200")
@@ -98,3 +108,20 @@ def test_rerunning_a_sweep_with_resume_auto_continues_each_job_in_its_directory(
         index = list(csv.DictReader(handle))
     assert [row["dir"] for row in index] == names  # the full overrides stay in the index
     assert all("resume=auto" in row["overrides"] and "total_steps=600" in row["overrides"] for row in index)
+    assert "sweep: 2 jobs: 2 finished" in again.stdout and not list(sweep.glob("*/refused.txt"))
+    # a further sweep into the same directory sums up its own job only; the index lists all three
+    more = train_cli("-m", "algo=sac", "seed=0", *TINY, f"hydra.sweep.dir={sweep}")
+    assert more.returncode == 0, more.stderr[-2000:]
+    assert f"sweep: 1 jobs: 1 finished; index: {sweep / 'index.csv'}" in more.stdout, more.stdout[-2000:]
+    assert len(_index(sweep)) == 3
+
+
+def _index(sweep: Path) -> list[dict[str, str]]:
+    with open(sweep / "index.csv", newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+def _files(run: Path) -> dict[str, bytes]:
+    """A job directory's files and their bytes (its lock aside)."""
+    return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*"))
+            if p.is_file() and p.name != ".rl_cli.lock"}
