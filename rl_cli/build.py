@@ -76,9 +76,13 @@ def resolve_device(name: str) -> torch.device:
     name = str(getattr(name, "value", name))
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("device='cuda' is not available on this machine: use device=cpu or device=auto")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError:  # torch's own message lists every backend it knows; one line says what rl_cli takes
+        raise ConfigError(f"device={name!r} is not allowed: must be cpu, cuda (or cuda:N) or auto") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={name!r} is not available on this machine: use device=cpu or device=auto")
+    return device
 
 
 def seed_everything(seed: int) -> None:

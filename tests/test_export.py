@@ -265,6 +265,17 @@ def test_load_policy_takes_any_numpy_layout(runs):
         assert np.array_equal(policy(frozen), expected)
 
 
+def test_load_policy_names_a_device_it_cannot_use(runs):
+    from rl_cli.errors import ConfigError
+
+    run = runs("td3", True)
+    with pytest.raises(ConfigError, match=r"^device='bogus' is not allowed: must be cpu, cuda \(or cuda:N\) or auto$"):
+        rl_cli.load_policy(run, device="bogus")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match=r"^device='cuda:0' is not available on this machine"):
+            rl_cli.load_policy(run, device="cuda:0")
+
+
 @pytest.mark.slow
 def test_rl_export_in_a_real_process(runs, tmp_path):
     run = runs("sac", False)
