@@ -24,7 +24,14 @@ from rl_cli.config_errors import format_config_error, is_config_error
 from rl_cli.errors import CheckpointError, Diverged, RunDirError, RunDirRefused, WriteError
 from rl_cli.launchers import threads_for_job
 from rl_cli.paths import CONF_DIR
-from rl_cli.rundir import RunDirLock, clean_temp_files, copy_logs, existing_run_files, start_logs_clean
+from rl_cli.rundir import (
+    LOCK_NAME,
+    RunDirLock,
+    clean_temp_files,
+    copy_logs,
+    existing_run_files,
+    start_logs_clean,
+)
 from rl_cli.runs import FAILURE_FILE, REFUSED_FILE, STOP_FILE, write_failure
 from rl_cli.schema import check_resume_compatible, register_schemas, validate, with_agent_target
 from rl_cli.signals import GracefulStop, StopRequested, SweepStopped
@@ -263,6 +270,24 @@ def _exit_for(exc: BaseException) -> None:
     sys.exit(code)
 
 
+def _remove_unused_run_dir() -> None:
+    """A single run refused before it wrote anything (a bad value, a missing checkpoint) leaves no directory in
+    outputs/runs/: Hydra made its default timestamped directory, which then holds only Hydra's empty log and the
+    lock file. A directory the user named (hydra.run.dir=) stays, as does anything holding more."""
+    hydra_cfg = HydraConfig.get()
+    if any(o.split("=", 1)[0].lstrip("+~") == "hydra.run.dir" for o in hydra_cfg.overrides.hydra):
+        return
+    run_dir = Path(hydra_cfg.runtime.output_dir)
+    log = run_dir / f"{hydra_cfg.job.name}.log"
+    with contextlib.suppress(OSError):
+        names = {p.name for p in run_dir.iterdir()}
+        unused = names <= {log.name, LOCK_NAME} and not (log.exists() and log.stat().st_size)
+        if unused and not RunDirLock.held(run_dir):
+            for name in names:
+                (run_dir / name).unlink()
+            run_dir.rmdir()
+
+
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="train")
 def hydra_main(cfg: DictConfig) -> float | FailedJob:
     if not _in_multirun():
@@ -271,6 +296,7 @@ def hydra_main(cfg: DictConfig) -> float | FailedJob:
         except BaseException as exc:  # exit here, before Hydra adds its own "Error executing job" report
             if isinstance(exc, SystemExit):
                 raise
+            _remove_unused_run_dir()
             _exit_for(exc)
     # a signal stops the whole sweep: this job checkpoints, no other starts (SystemExit: submitit's requeue)
     with JobGuard(Path(str(HydraConfig.get().sweep.dir))) as job:

@@ -81,6 +81,19 @@ def test_bad_input_fails_with_one_clear_line(args, needle, tmp_path, monkeypatch
     check_one_line(run_in_process(cli, "rl-train", [*TINY, *args, f"hydra.run.dir={run}"]), needle, run)
 
 
+@pytest.mark.parametrize("args", [["algo.tau=1.5"], ["resume=/no/such/run"], ["env.id=CartPole-v1"]])
+def test_a_refused_run_leaves_no_directory_in_outputs(args, tmp_path, monkeypatch):
+    """Hydra makes the default timestamped run directory before rl-train runs; a refused start (before torch, or
+    after the env was probed) takes it away again, so typos do not pile up empty runs in outputs/runs/."""
+    monkeypatch.chdir(tmp_path)
+    result = run_in_process(cli, "rl-train", [*TINY, *args])
+    assert result.returncode == 2, result.stderr
+    assert list((tmp_path / "outputs" / "runs").iterdir()) == []
+    named = tmp_path / "mine"
+    assert run_in_process(cli, "rl-train", [*TINY, *args, f"hydra.run.dir={named}"]).returncode == 2
+    assert named.is_dir()  # a directory the user named stays
+
+
 @pytest.mark.parametrize("index", [0, 10, 21, 25])
 def test_bad_input_in_a_real_process(index, tmp_path):
     args, needle = CASES[index]
