@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import sys
 import time
@@ -48,14 +49,14 @@ class SweepSummary:
 
 
 FAILED_STATUSES = ("failed", "refused", "unreadable", "mixed")
-# A job directory is this sweep's when one of these was written since the sweep began (less a margin for the clock
-# of a shared file system): a sweep into a used directory sums up its own jobs, not the earlier ones there.
+# A job directory is this sweep's when one of these was written after the sweep began, as the file system's clock
+# tells (START_MARK, written at the start, beside the jobs): a sweep into a used directory sums up its own jobs only.
 JOB_FILES = (".hydra/config.yaml", FAILURE_FILE, REFUSED_FILE, STOP_FILE, "eval.csv", "train.csv")
-CLOCK_MARGIN_S = 2.0
+START_MARK = ".rl_cli.sweep_start"
 
 _last_summary: SweepSummary | None = None
 _watcher: SweepWatcher | None = None  # the running sweep's (this process is its parent)
-_started_at: float | None = None  # when it began (time.time())
+_started_ns: int | None = None  # when it began: START_MARK's mtime (else this machine's clock), in ns
 
 
 def take_sweep_summary() -> SweepSummary | None:
@@ -76,13 +77,25 @@ def close_sweep_watcher() -> None:
         _watcher = None
 
 
-def written_since(job_dir: Path, since: float) -> bool:
-    """Whether this job directory was written by a sweep that began at ``since``."""
+def written_since(job_dir: Path, since_ns: int) -> bool:
+    """Whether this job directory was written by a sweep that began at ``since_ns``."""
     for name in JOB_FILES:
         with contextlib.suppress(OSError):
-            if (job_dir / name).stat().st_mtime >= since - CLOCK_MARGIN_S:
+            if (job_dir / name).stat().st_mtime_ns >= since_ns:
                 return True
     return False
+
+
+def mark_sweep_start(sweep_dir: Path) -> int:
+    """START_MARK's mtime, written now: the start on the clock that stamps the jobs' files (a shared file system's
+    server on a cluster). This machine's clock where the sweep directory cannot be written (its launcher says so)."""
+    marker = sweep_dir / START_MARK
+    try:
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        marker.write_text(f"{os.getpid()}\n")
+        return marker.stat().st_mtime_ns
+    except OSError:
+        return time.time_ns()
 
 
 def _summarise(sweep_dir: Path) -> SweepSummary:
@@ -92,8 +105,8 @@ def _summarise(sweep_dir: Path) -> SweepSummary:
         rows = sweep_rows(sweep_dir)
     except Exception:
         rows = []
-    if _started_at is not None:
-        rows = [row for row in rows if written_since(sweep_dir / row["dir"], _started_at)]
+    if _started_ns is not None:
+        rows = [row for row in rows if written_since(sweep_dir / row["dir"], _started_ns)]
     failures = [row for row in rows if row["status"] in FAILED_STATUSES]
     return SweepSummary(index, Counter(row["status"] for row in rows), failures, signals.first_signal())
 
@@ -135,9 +148,9 @@ class SweepIndex(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         """This process is the sweep's parent: a signal from now on stops the whole sweep (rl_cli.sweepstop)."""
-        global _watcher, _started_at
+        global _watcher, _started_ns
         close_sweep_watcher()
-        _started_at = time.time()
+        _started_ns = mark_sweep_start(Path(str(config.hydra.sweep.dir)))
         _watcher = SweepWatcher(Path(str(config.hydra.sweep.dir)))
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
