@@ -22,6 +22,7 @@ import torch
 
 from rl_cli.atomic import temp_beside
 from rl_cli.errors import CheckpointError, WriteError
+from rl_cli.paths import owning_run
 
 FORMAT = "rl_cli-checkpoint-1"
 # Kept in both a checkpoint and its buffer file, so a buffer file that is not the checkpoint's own is refused.
@@ -256,12 +257,6 @@ class Checkpointer:
             check_buffer_tie(Path(path), state, buffer_file, buffer)
             buffer = {k: v for k, v in buffer.items() if k != TIE_KEY}
         return Resumable(path, state, buffer, source_run=owning_run(Path(path)))
-
-
-def owning_run(checkpoint: Path) -> Path | None:
-    """The run directory a checkpoint belongs to: the one above its checkpoints/ folder. A file kept anywhere else
-    has none, so no other directory's logs are taken for its history."""
-    return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else None
 
 
 def step_of(path: Path) -> int | None:

@@ -24,6 +24,7 @@ from omegaconf import OmegaConf
 
 from rl_cli.config_errors import format_config_error, is_config_error
 from rl_cli.errors import CheckpointError, ConfigError
+from rl_cli.paths import owning_run
 
 
 @dataclass
@@ -216,7 +217,7 @@ def path_hash(path: Path) -> str:
 def checkpoint_name(path: Path, run: Path) -> str:
     """The checkpoint's stem, with its run's name in front when it is not ``run``'s own: another run is named by its
     directory and a hash of its path, as two runs may share a directory name (every sweep's 0_seed=0)."""
-    owner = path.parent.parent if path.parent.name == "checkpoints" else path.parent
+    owner = owning_run(path) or path.parent  # a file kept outside checkpoints/ is named by its own folder
     prefix = "" if owner.resolve() == Path(run).resolve() else f"{owner.name}-{path_hash(owner)}_"
     return f"{prefix}{path.stem}"
 

@@ -1,4 +1,5 @@
-"""Where the YAML configs live: inside the installed package (wheel) or at the repo's top level (editable)."""
+"""Where things live: the YAML configs (inside the installed package, or at the repo's top level when editable), and
+the run a checkpoint belongs to. Torch-free, so the commands can answer bad arguments before torch loads."""
 
 from __future__ import annotations
 
@@ -15,3 +16,9 @@ def _find_conf_dir() -> Path:
 
 
 CONF_DIR = _find_conf_dir()
+
+
+def owning_run(checkpoint: Path) -> Path | None:
+    """The run directory a checkpoint belongs to: the one above its checkpoints/ folder. A file kept anywhere else
+    has none, so no other directory's logs are taken for its history."""
+    return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else None
