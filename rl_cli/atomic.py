@@ -1,8 +1,10 @@
-"""Temp files for writes that are renamed into place whole (checkpoints, the sweep index, exported policies)."""
+"""Temp files for writes that are renamed into place whole (checkpoints, the sweep index, exported policies,
+rl-eval's results and videos)."""
 
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from pathlib import Path
 
@@ -27,3 +29,28 @@ def temp_beside(path: Path) -> Path:
     os.close(fd)
     os.chmod(name, 0o666 & ~current_umask())
     return Path(name)
+
+
+# .<name>.<writer pid>.partial[.mp4]: rl-train's start-up cleanup leaves a temp file alone while its writer lives
+_PARTIAL = re.compile(r"^\..+\.(\d+)\.partial(\.mp4)?$")
+
+
+def partial_beside(path: Path, suffix: str = "") -> Path:
+    """Where to write ``path`` before renaming it into place, named with this process's pid: an rl-eval writing
+    into a run's eval/ folder does not hold the run's lock, so the run's start-up must tell its file from a dead
+    process's."""
+    return path.with_name(f".{path.name}.{os.getpid()}.partial{suffix}")
+
+
+def writer_alive(path: Path) -> bool:
+    """Whether ``path`` is a ``partial_beside`` file whose writer (another process) is still running."""
+    match = _PARTIAL.match(path.name)
+    if match is None or int(match.group(1)) == os.getpid():
+        return False
+    try:
+        os.kill(int(match.group(1)), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True

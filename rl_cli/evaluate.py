@@ -22,6 +22,7 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
+from rl_cli.atomic import partial_beside
 from rl_cli.config_errors import format_config_error, is_config_error
 from rl_cli.errors import CheckpointError, ConfigError
 from rl_cli.paths import owning_run
@@ -200,7 +201,7 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
         video = write_mp4(frames, out.with_suffix(".mp4"), fps)
         report.update(video=str(video), video_seed=seed, video_return=video_return, video_frames=len(frames))
     out.parent.mkdir(parents=True, exist_ok=True)
-    partial = out.with_name(f".{out.name}.partial")
+    partial = partial_beside(out)
     try:
         partial.write_text(json.dumps(_finite_or_none(report), indent=2, allow_nan=False) + "\n")
         os.replace(partial, out)

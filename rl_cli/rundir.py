@@ -19,6 +19,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rl_cli.atomic import writer_alive
 from rl_cli.errors import RunDirError, RunDirRefused
 
 LOCK_NAME = ".rl_cli.lock"
@@ -123,13 +124,15 @@ def check_can_write(path: Path, key: str) -> None:
 
 
 def clean_temp_files(run_dir: Path) -> list[Path]:
-    """Remove what a killed process left half-written: temp files, and buffer files whose checkpoint is missing."""
+    """Remove what a killed process left half-written: temp files, and buffer files whose checkpoint is missing.
+
+    An rl-eval may be writing into eval/ without the run's lock: its temp file stays while its process lives."""
     removed = []
     for folder in (run_dir, run_dir / "checkpoints", run_dir / "eval"):
         if not folder.is_dir():
             continue
         for path in folder.iterdir():
-            if path.is_file() and (_TEMP.match(path.name) or _orphan_buffer(path)):
+            if path.is_file() and (_TEMP.match(path.name) or _orphan_buffer(path)) and not writer_alive(path):
                 path.unlink(missing_ok=True)
                 removed.append(path)
     return removed

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rl_cli.atomic import partial_beside
+
 
 def write_mp4(frames: list[np.ndarray], path: Path, fps: int) -> Path:
     """H.264 mp4 of uint8 (H, W, 3) frames; written beside and renamed, so no half file is left on failure."""
@@ -17,7 +19,7 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: int) -> Path:
         raise ValueError("no frames to write")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.name}.partial.mp4")
+    partial = partial_beside(path, ".mp4")
     try:
         with imageio.get_writer(partial, fps=fps, codec="libx264", macro_block_size=1,
                                 ffmpeg_log_level="error", pixelformat="yuv420p") as writer:

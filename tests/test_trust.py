@@ -222,16 +222,27 @@ def test_cut_csv_keeps_complete_rows_up_to_the_step(tmp_path):
 
 
 def test_temp_files_left_by_a_kill_are_cleaned_on_the_next_start(finished_run, tmp_path):
+    """...but not the temp file of an rl-eval still writing into the run's eval/ folder (it holds no lock)."""
     run = copy_run(finished_run, tmp_path / "run")
     ckpts = run / "checkpoints"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     leftovers = [ckpts / ".step_0000000600.pt.k3j2.tmp", ckpts / ".last.pt.1234.tmp",
-                 ckpts / "step_0000000600.buffer.pt", run / "eval" / ".last_step400_2ep_seed10000.json.partial"]
-    for path in leftovers:
-        path.parent.mkdir(exist_ok=True)
-        path.write_bytes(b"half")
-    result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+                 ckpts / "step_0000000600.buffer.pt", run / "eval" / ".last_step400_2ep_seed10000.json.partial",
+                 run / "eval" / f".last_step600_2ep_seed10000.json.{dead.stdout.strip()}.partial",
+                 run / "eval" / f".last_step600_2ep_seed10000.mp4.{dead.stdout.strip()}.partial.mp4"]
+    writer = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"])
+    try:
+        being_written = run / "eval" / f".best_step500_10ep_seed10000.mp4.{writer.pid}.partial.mp4"
+        for path in [*leftovers, being_written]:
+            path.parent.mkdir(exist_ok=True)
+            path.write_bytes(b"half")
+        result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+    finally:
+        writer.kill()
+        writer.wait()
     assert result.returncode == 0, result.stderr
     assert not [p for p in leftovers if p.exists() and p.read_bytes() == b"half"]
+    assert being_written.read_bytes() == b"half"
     # the orphan buffer file was removed, then the resumed run wrote its own step 600 (and its buffer)
     assert load(ckpts / "step_0000000600.pt")["buffer_file"] == "step_0000000600.buffer.pt"
     assert load(ckpts / "step_0000000600.buffer.pt")["size"] > 600
