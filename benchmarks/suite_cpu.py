@@ -7,6 +7,10 @@ runs), the figure per test file and the costliest tests.
 
     python benchmarks/suite_cpu.py                    # the whole suite, as make test runs it
     python benchmarks/suite_cpu.py -m "not slow"      # any pytest arguments
+    python benchmarks/suite_cpu.py --save rows.json   # also keep every test's figure (first argument only)
+
+It also prints the wall time and how busy the cores were (CPU seconds over wall time times cores): a suite that
+leaves the cores idle (tests that sleep or wait) gains from more workers, a busy one only from cheaper tests.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import resource
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -43,13 +48,15 @@ def pytest_runtest_protocol(item, nextitem):
         handle.write(json.dumps(row) + "\n")
 
 
-def summary(rows: list[dict], top: int = 25) -> str:
+def summary(rows: list[dict], wall_s: float, cores: int, top: int = 25) -> str:
     total = sum(r["cpu_s"] for r in rows)
     slow = sum(r["cpu_s"] for r in rows if r["slow"])
     learning = sum(r["cpu_s"] for r in rows if r["test"].startswith("tests/test_learning.py"))
     lines = [f"{len(rows)} tests, {total:.0f} CPU s: slow {slow:.0f}, fast {total - slow:.0f}, "
              f"learning runs {learning:.0f} ({100 * learning / max(total, 1e-9):.0f}%); "
-             f"at 2 busy cores at least {total / 2 / 60:.1f} min of wall time", "", "CPU s  tests  file"]
+             f"at 2 busy cores at least {total / 2 / 60:.1f} min of wall time",
+             f"wall {wall_s / 60:.1f} min; the tests used {100 * total / max(wall_s * cores, 1e-9):.0f}% of "
+             f"{cores} cores over it", "", "CPU s  tests  file"]
     by_file: dict[str, list[float]] = collections.defaultdict(list)
     for r in rows:
         by_file[r["test"].split("::")[0]].append(r["cpu_s"])
@@ -63,15 +70,23 @@ def summary(rows: list[dict], top: int = 25) -> str:
 
 def main() -> int:
     repo = Path(__file__).resolve().parent.parent
+    args = sys.argv[1:]
+    save = None
+    if args[:1] == ["--save"]:
+        save, args = Path(args[1]), args[2:]
     with tempfile.TemporaryDirectory(prefix="suite_cpu_") as out:
         env = {**os.environ, OUT_ENV: out, "PYTHONPATH": os.pathsep.join(
             [str(Path(__file__).parent), *filter(None, [os.environ.get("PYTHONPATH")])])}
         env.setdefault("MUJOCO_GL", "egl")  # as the Makefile sets it
-        args = sys.argv[1:] or ["-n", "2", "--dist", "worksteal"]
+        args = args or ["-n", "2", "--dist", "worksteal"]
+        start = time.monotonic()
         code = subprocess.run([sys.executable, "-m", "pytest", "-p", "suite_cpu", "-q", *args], cwd=repo,
                               env=env).returncode
+        wall_s = time.monotonic() - start
         rows = [json.loads(line) for path in Path(out).glob("worker_*.jsonl") for line in path.open()]
-    print(summary(rows))
+    if save:
+        save.write_text(json.dumps(rows, indent=0) + "\n")
+    print(summary(rows, wall_s, os.cpu_count() or 1))
     return code
 
 
