@@ -73,6 +73,8 @@ def main() -> int:
     args = sys.argv[1:]
     save = None
     if args[:1] == ["--save"]:
+        if len(args) < 2:
+            sys.exit("suite_cpu.py: --save needs a file path, e.g. --save rows.json")
         save, args = Path(args[1]), args[2:]
     with tempfile.TemporaryDirectory(prefix="suite_cpu_") as out:
         env = {**os.environ, OUT_ENV: out, "PYTHONPATH": os.pathsep.join(
