@@ -54,7 +54,7 @@ def summary(rows: list[dict], wall_s: float, cores: int, top: int = 25) -> str:
     learning = sum(r["cpu_s"] for r in rows if r["test"].startswith("tests/test_learning.py"))
     lines = [f"{len(rows)} tests, {total:.0f} CPU s: slow {slow:.0f}, fast {total - slow:.0f}, "
              f"learning runs {learning:.0f} ({100 * learning / max(total, 1e-9):.0f}%); "
-             f"at 2 busy cores at least {total / 2 / 60:.1f} min of wall time",
+             f"at {cores} busy cores at least {total / cores / 60:.1f} min of wall time",
              f"wall {wall_s / 60:.1f} min; the tests used {100 * total / max(wall_s * cores, 1e-9):.0f}% of "
              f"{cores} cores over it", "", "CPU s  tests  file"]
     by_file: dict[str, list[float]] = collections.defaultdict(list)
