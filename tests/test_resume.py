@@ -89,7 +89,10 @@ def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
     assert [e.step for e in events.Scalars("eval/return_mean")] == [int(s) for s in column(ref / "eval.csv")]
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow)])
+# make test only (16 s of make test-fast on the AVX-512 EPYC): test-fast still resumes a killed run exactly (the
+# SIGKILL case above) and stops on signals in real processes (test_trust's Ctrl-C cases)
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_signal_writes_checkpoint_and_exits_cleanly_then_resumes_exactly(signum, tmp_path):
     args = [*BASE, "env=pendulum"]
     ref, cut = tmp_path / "ref", tmp_path / "cut"

@@ -115,6 +115,8 @@ def test_joblib_jobs_run_in_parallel_and_share_the_cores(joblib_sweep):
     assert any(a[0] < b[1] and b[0] < a[1] for a, b in itertools.combinations(spans, 2)), spans
 
 
+# the hparams and rl-report checks over the joblib sweep are make test only (its 13 s fixture): make test-fast
+# checks both over the sequential sweep of the three algorithms below
 def _hparams_events(tb_dir: Path) -> tuple[dict[str, object], list[str]]:
     values, metrics = {}, []
     for events in tb_dir.glob("events.out.tfevents.*"):
@@ -132,6 +134,7 @@ def _hparams_events(tb_dir: Path) -> tuple[dict[str, object], list[str]]:
     return values, metrics
 
 
+@HEAVY
 def test_each_run_logs_its_hyperparameters_for_the_hparams_tab(joblib_sweep):
     sweep, _ = joblib_sweep
     for job in _job_dirs(sweep):
@@ -144,6 +147,7 @@ def test_each_run_logs_its_hyperparameters_for_the_hparams_tab(joblib_sweep):
         assert "hparams/final_return" in metrics
 
 
+@HEAVY
 def test_rl_report_over_the_sweep(joblib_sweep, tmp_path):
     sweep, _ = joblib_sweep
     out = tmp_path / "report"

@@ -188,6 +188,9 @@ def test_same_numbers_at_one_two_and_three_threads(name, tmp_path):
     assert thread_column(runs[2])[0] == 3
 
 
+# make test only (13 s of make test-fast): test-fast still changes the count inside a run (below) and resumes
+# exactly (test_resume's SIGKILL case)
+@pytest.mark.slow
 def test_a_resume_at_another_thread_count_continues_the_same_run(tmp_path):
     whole = run(tmp_path / "whole", "algo=sac", "threads=1")
     first = tmp_path / "whole" / "checkpoints"
