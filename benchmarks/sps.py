@@ -12,6 +12,7 @@ keeps torch's default), then the equal-settings comparison (both at --threads, u
     python benchmarks/sps.py --quick        # fewer steps and repetitions
     python benchmarks/sps.py --algos sac --skip-scaling   # SAC beside SB3's SAC only
     python benchmarks/sps.py --skip-bf16    # fp32 only (precision=bf16 is measured at default and 1024-1024 sizes)
+    python benchmarks/sps.py --only-wide --skip-sb3   # rl_cli bf16 against fp32 at 1024-1024 only
 """
 
 from __future__ import annotations
@@ -257,6 +258,8 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true")
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"], help="rl_cli's precision= (worker)")
     parser.add_argument("--skip-bf16", action="store_true", help="leave out precision=bf16")
+    parser.add_argument("--only-wide", action="store_true",
+                        help="only bf16 against fp32 (and SB3) at 1024-1024, batch 512: no default sizes, memory or scaling")
     parser.add_argument("--wide-steps", type=int, default=400,
                         help="learning steps per measurement at 1024-1024, batch 512 (bf16 against fp32 and SB3)")
     parser.add_argument("--run-dir", default="")
@@ -272,6 +275,9 @@ def main() -> None:
 
     import tempfile
 
+    if args.only_wide and args.skip_bf16:
+        parser.error("--only-wide measures precision=bf16: it cannot go with --skip-bf16")
+
     if args.quick:
         args.steps, args.reps = 1000, 2
     common = {"threads": args.threads, "steps": args.steps, "warmup": args.warmup, "batch": args.batch,
@@ -280,9 +286,10 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} cores, threads={args.threads}, env={ENV_ID}, batch={args.batch}, "
           f"hidden={args.hidden}x2, 1 update/step, learning phase {args.steps} steps after {args.warmup} warm-up")
     results: dict[str, dict] = {}
-    for algo in args.algos.split(","):
+    default_sizes = [] if args.only_wide else args.algos.split(",")
+    for algo in default_sizes:
         results[f"{algo}_shipped"] = as_shipped(algo, common, args, tmp)
-    for algo in args.algos.split(","):
+    for algo in default_sizes:
         results[algo] = compare(algo, common, args, tmp, "")
     if not args.skip_bf16:
         wide = {**common, "hidden": 1024, "batch": 512, "steps": args.wide_steps}
@@ -290,6 +297,8 @@ def main() -> None:
         for algo in args.algos.split(","):
             results[f"{algo}_wide"] = compare(algo, wide, args, tmp, "wide ")
 
+    if args.only_wide:
+        return
     resident, info = measure("memory")
     per = info["nbytes"] / 1e6
     naive = 1_000_000 * (2 * 348 * 4 + 17 * 4 + 4 + 1)
