@@ -259,7 +259,8 @@ def main() -> None:
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"], help="rl_cli's precision= (worker)")
     parser.add_argument("--skip-bf16", action="store_true", help="leave out precision=bf16")
     parser.add_argument("--only-wide", action="store_true",
-                        help="only bf16 against fp32 (and SB3) at 1024-1024, batch 512: no default sizes, memory or scaling")
+                        help="only bf16 against fp32 (and SB3) at 1024-1024, batch 512 (no default sizes, memory "
+                        "or scaling)")
     parser.add_argument("--wide-steps", type=int, default=400,
                         help="learning steps per measurement at 1024-1024, batch 512 (bf16 against fp32 and SB3)")
     parser.add_argument("--run-dir", default="")
