@@ -90,7 +90,7 @@ def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
 
 
 # make test only (16 s of make test-fast on the AVX-512 EPYC): test-fast still resumes a killed run exactly (the
-# SIGKILL case above) and stops on signals in real processes (test_trust's Ctrl-C cases)
+# SIGKILL case above) and stops on Ctrl-C in real processes (test_trust.py and test_trust2.py)
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_signal_writes_checkpoint_and_exits_cleanly_then_resumes_exactly(signum, tmp_path):

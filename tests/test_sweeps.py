@@ -115,8 +115,6 @@ def test_joblib_jobs_run_in_parallel_and_share_the_cores(joblib_sweep):
     assert any(a[0] < b[1] and b[0] < a[1] for a, b in itertools.combinations(spans, 2)), spans
 
 
-# the hparams and rl-report checks over the joblib sweep are make test only (its 13 s fixture): make test-fast
-# checks both over the sequential sweep of the three algorithms below
 def _hparams_events(tb_dir: Path) -> tuple[dict[str, object], list[str]]:
     values, metrics = {}, []
     for events in tb_dir.glob("events.out.tfevents.*"):
@@ -134,6 +132,8 @@ def _hparams_events(tb_dir: Path) -> tuple[dict[str, object], list[str]]:
     return values, metrics
 
 
+# the hparams and rl-report checks over the joblib sweep are make test only (its 13 s fixture): make test-fast
+# checks both over the sequential sweep of the three algorithms below
 @HEAVY
 def test_each_run_logs_its_hyperparameters_for_the_hparams_tab(joblib_sweep):
     sweep, _ = joblib_sweep
