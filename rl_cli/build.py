@@ -44,6 +44,7 @@ class LoopSettings:
     learning_starts: int
     batch_size: int
     utd: float
+    updates_at_episode_end: bool  # update_schedule=episode: the updates earned in an episode, made at its end
     eval_every: int
     eval_episodes: int
     eval_seed: int
@@ -278,7 +279,8 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     )
     settings = LoopSettings(
         seed=cfg.seed, total_steps=cfg.total_steps, learning_starts=cfg.learning_starts,
-        batch_size=cfg.algo.batch_size, utd=cfg.algo.utd, eval_every=cfg.eval.every,
+        batch_size=cfg.algo.batch_size, utd=cfg.algo.utd, updates_at_episode_end=cfg.update_schedule == "episode",
+        eval_every=cfg.eval.every,
         eval_episodes=cfg.eval.episodes, eval_seed=cfg.seed + cfg.eval.seed_offset,
         checkpoint_every=cfg.checkpoint.every, log_every=cfg.log.every,
         config=OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),

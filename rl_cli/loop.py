@@ -228,6 +228,7 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
 
         if state.step > s.learning_starts and len(c.buffer) >= s.batch_size:
             state.update_credit += s.utd * num_envs
+        if not s.updates_at_episode_end or ended.any():
             while state.update_credit >= 1.0:
                 state.averager.add(c.agent.update(c.buffer.sample(s.batch_size)))
                 state.update_credit -= 1.0

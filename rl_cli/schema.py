@@ -35,6 +35,14 @@ class Device(str, Enum):
     cuda = "cuda"
 
 
+class UpdateSchedule(str, Enum):
+    """When the loop makes its updates: after every env step, or all of an episode's at its end (the TD3 paper's
+    and TD7's code). The number of updates is the same."""
+
+    step = "step"
+    episode = "episode"
+
+
 class Precision(str, Enum):
     """fp32 everywhere (the faithful default), or bf16 matrix products in the updates (rl_cli/precision.py)."""
 
@@ -209,6 +217,7 @@ class TrainConfig:
     compile: bool = False
     total_steps: int = 1_000_000
     learning_starts: int = 25_000
+    update_schedule: UpdateSchedule = UpdateSchedule.step
     eval: EvalConfig = field(default_factory=EvalConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     log: LogConfig = field(default_factory=LogConfig)
@@ -284,10 +293,17 @@ def _job_dirname_resolver(num: Any, *_old_args: Any, _root_: DictConfig) -> str:
     return job_dirname(num, ",".join(job_name_overrides(_root_)))
 
 
+def _by_task_resolver(task: str, values: dict[str, Any], default: Any) -> Any:
+    """``${by_task:${env.name},{hopper: 1000},10000}``: a value a paper set per task (the presets), else its default."""
+    return values.get(task, default)
+
+
 def register_schemas() -> None:
     """Put the schemas where the YAML defaults lists look for them, and the resolvers it uses (idempotent)."""
     if not OmegaConf.has_resolver("job_dirname"):
         OmegaConf.register_new_resolver("job_dirname", _job_dirname_resolver)
+    if not OmegaConf.has_resolver("by_task"):
+        OmegaConf.register_new_resolver("by_task", _by_task_resolver)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(group="schema/algo", name="td3", node=TD3Config)
@@ -360,6 +376,9 @@ def validate(cfg: DictConfig) -> None:
     _require(cfg.learning_starts >= 0, "learning_starts", ">= 0", cfg.learning_starts)
     _require(cfg.learning_starts >= algo.batch_size, "learning_starts",
              f">= algo.batch_size ({algo.batch_size}) so the first batch is full", cfg.learning_starts)
+    if cfg.update_schedule == UpdateSchedule.episode:
+        _require(cfg.env.num_envs == 1, "env.num_envs", "1 with update_schedule=episode (a burst per episode's end "
+                 "of one env)", cfg.env.num_envs)
     _require(cfg.checkpoint.keep >= 1, "checkpoint.keep", "an integer >= 1", cfg.checkpoint.keep)
     _require(cfg.eval.seed_offset >= 0, "eval.seed_offset", ">= 0", cfg.eval.seed_offset)
     _require(16 <= cfg.eval.video_size <= 2048, "eval.video_size", "in [16, 2048] pixels", cfg.eval.video_size)
@@ -421,7 +440,9 @@ def with_agent_target(config: dict[str, Any]) -> dict[str, Any]:
 
 # Keys that must match between a checkpoint and the run that resumes it; the rest (total_steps, eval, log,
 # checkpoint, device, threads, precision, compile, resume) may change.
-RESUME_MUST_MATCH = ("seed", "algo", "network", "env", "noise", "learning_starts")
+RESUME_MUST_MATCH = ("seed", "algo", "network", "env", "noise", "learning_starts", "update_schedule")
+# What a key missing from a saved config meant when it was saved (the key came later with this default).
+SAVED_DEFAULTS = {"update_schedule": "step"}
 
 
 def flatten(prefix: str, value: Any) -> dict[str, Any]:
@@ -436,7 +457,8 @@ def flatten(prefix: str, value: Any) -> dict[str, Any]:
 def check_resume_compatible(saved: dict[str, Any], current: dict[str, Any]) -> None:
     """Raise ConfigError naming the first key where the checkpoint's config and this run's config differ."""
     for section in RESUME_MUST_MATCH:
-        old, new = flatten(section, saved.get(section)), flatten(section, current.get(section))
+        old = flatten(section, saved.get(section, SAVED_DEFAULTS.get(section)))
+        new = flatten(section, current.get(section, SAVED_DEFAULTS.get(section)))
         for key in sorted(old.keys() | new.keys()):
             if old.get(key) != new.get(key):
                 raise ConfigError(f"resume: the checkpoint was made with {key}={old.get(key)!r} but this run has "

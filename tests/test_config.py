@@ -76,6 +76,36 @@ def test_experiment_ddpg_lillicrap():
     assert OmegaConf.select(cfg, "noise._target_") == "rl_cli.noise.OrnsteinUhlenbeckNoise"
 
 
+# The papers' presets: (preset, task) -> (algorithm, learning_starts) as the papers' code ran that task
+PAPER_STARTS = {
+    ("td3_fujimoto", "halfcheetah"): ("td3", 10_000), ("td3_fujimoto", "ant"): ("td3", 10_000),
+    ("td3_fujimoto", "hopper"): ("td3", 1000), ("td3_fujimoto", "walker2d"): ("td3", 1000),
+    ("td3_fujimoto", "inverted_pendulum"): ("td3", 1000), ("td3_fujimoto", "humanoid"): ("td3", 10_000),
+    ("ddpg_fujimoto", "walker2d"): ("ddpg", 1000), ("ddpg_fujimoto", "ant"): ("ddpg", 10_000),
+    ("sac_haarnoja", "hopper"): ("sac", 10_000), ("sac_haarnoja", "humanoid"): ("sac", 10_000),
+}
+
+
+@pytest.mark.parametrize(("preset", "task"), sorted(PAPER_STARTS))
+def test_paper_presets_take_each_tasks_own_start(preset, task):
+    cfg = compose_cfg([f"experiment={preset}", f"env={task}"])
+    validate(cfg)
+    algo, starts = PAPER_STARTS[preset, task]
+    assert (cfg.algo.name, cfg.learning_starts) == (algo, starts)
+    if preset == "sac_haarnoja":
+        assert (cfg.update_schedule, cfg.algo.lr_alpha, list(cfg.network.hidden_sizes)) == ("step", 3e-4, [256, 256])
+        assert OmegaConf.select(cfg, "noise._target_") == "rl_cli.noise.NoNoise"
+    else:
+        assert cfg.update_schedule == "episode" and list(cfg.network.hidden_sizes) == [400, 300]
+        assert (cfg.algo.lr_actor, cfg.algo.lr_critic, cfg.algo.batch_size, cfg.noise.sigma) == (1e-3, 1e-3, 100, 0.1)
+        assert cfg.algo.n_critics == (2 if algo == "td3" else 1)
+
+
+def test_a_preset_value_still_yields_to_the_command_line():
+    cfg = compose_cfg(["experiment=td3_fujimoto", "env=ant", "learning_starts=5000", "update_schedule=step"])
+    assert (cfg.learning_starts, cfg.update_schedule) == (5000, "step")
+
+
 def test_any_gymnasium_id_through_env_id(tmp_path):
     cfg = compose_cfg([*TINY, "env.id=MountainCarContinuous-v0"])
     components, _ = build(cfg, tmp_path)

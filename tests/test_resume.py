@@ -28,6 +28,8 @@ CASES = {
     # 64-64: bf16 is emulated on CPUs without bf16 units (AVX2), where a 256-256 run took 32 CPU-s alone here and this 6
     "td3-bf16": ["env=pendulum", "algo=td3", "precision=bf16", "network.hidden_sizes=[64,64]"],
     "td3-nstep3": ["env=pendulum", "algo=td3", "noise=gaussian", "algo.n_step=3"],
+    # the kill lands mid-episode with updates owed to its end (checkpoints at 300 and 600 of 200-step episodes)
+    "td3-episode-updates": ["env=pendulum", "algo=td3", "update_schedule=episode"],
 }
 
 
