@@ -150,6 +150,8 @@ class ReplayBuffer:
         for k in range(1, self.n_step):
             nxt = self.next_row[last]  # valid: ``last`` is always a sampleable row
             going &= self.sampleable[nxt]
+            if not bool(going.any()):  # every window has ended (its episode did): the rest would add nothing
+                break
             last = torch.where(going, nxt, last)
             rew = rew + torch.where(going, self.rew[last], 0.0) * self.gamma_powers[k]
             steps += going

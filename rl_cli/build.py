@@ -202,6 +202,14 @@ def available_memory() -> int | None:
     return None
 
 
+def check_n_step_fits(n_step: int, env: gym.Env) -> None:
+    """A window longer than an episode cannot happen (it ends with the episode): refuse it instead of walking it."""
+    limit = env.spec.max_episode_steps if env.spec is not None else None
+    if limit is not None and n_step > limit:
+        raise ConfigError(f"algo.n_step={n_step} is not allowed: must be <= {limit}, the length of "
+                          f"{env.spec.id}'s episodes (a window ends with its episode)")
+
+
 def check_buffer_fits(capacity: int, obs_dim: int, act_dim: int) -> None:
     """Refuse a replay buffer larger than the free memory before allocating it (the OOM killer gives no line)."""
     needed, free = ReplayBuffer.estimate_bytes(capacity, obs_dim, act_dim), available_memory()
@@ -256,6 +264,7 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     envs = make_vector_env(env_cfg.id, env_cfg.num_envs, kwargs, env_cfg.max_episode_steps)
     eval_env = make_env(env_cfg.id, kwargs, env_cfg.max_episode_steps)
     probe_env(eval_env, env_cfg.id, kwargs)
+    check_n_step_fits(cfg.algo.get("n_step", 1), eval_env)
     obs_dim = int(np.prod(envs.single_observation_space.shape))
     act_dim = int(np.prod(envs.single_action_space.shape))
     noise = instantiate_safely(cfg.noise, "noise", num_envs=env_cfg.num_envs, act_dim=act_dim, seed=cfg.seed + 3)

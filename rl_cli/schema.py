@@ -361,8 +361,8 @@ def validate(cfg: DictConfig) -> None:
     _require(0.0 <= algo.gamma < 1.0, "algo.gamma", "in [0, 1)", algo.gamma)
     _require(0.0 < algo.tau <= 1.0, "algo.tau", "in (0, 1]", algo.tau)
     _require(algo.n_critics >= 1, "algo.n_critics", "an integer >= 1", algo.n_critics)
-    _require(algo.get("n_step", 1) >= 1, "algo.n_step", "an integer >= 1 (1: one-step targets)",
-             algo.get("n_step", 1))
+    _require(1 <= algo.get("n_step", 1) <= algo.buffer_size, "algo.n_step",
+             f"an integer in [1, algo.buffer_size ({algo.buffer_size})] (1: one-step targets)", algo.get("n_step", 1))
     _require(algo.critic_weight_decay >= 0, "algo.critic_weight_decay", ">= 0", algo.critic_weight_decay)
     if algo.grad_clip_norm is not None:
         _require(algo.grad_clip_norm > 0, "algo.grad_clip_norm", "> 0 or null (off)", algo.grad_clip_norm)

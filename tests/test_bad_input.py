@@ -61,6 +61,13 @@ CASES = [
     (["seed=1)"], "seed=1): extraneous input ')'"),
     # a sweep job's directory (0_seed=0) given to resume=: Hydra's grammar needs the value quoted; say how
     (["resume=/sweep/0_seed=0"], """needs quotes inside the argument: 'resume="/sweep/0_seed=0"'"""),
+    # values a check accepted once and that hung or crashed the run (issue 43)
+    (["algo.n_step=1234567890123456789012"], "algo.n_step=1234567890123456789012 is not allowed: must be an integer "
+                                             "in [1, algo.buffer_size (1000000)]"),
+    (["algo.n_step=201"], "algo.n_step=201 is not allowed: must be <= 200, the length of Pendulum-v1's episodes"),
+    (["algo=sac", "algo.n_step=100000000"], "algo.n_step=100000000 is not allowed"),
+    (["update_schedule=epoch"], "update_schedule"),
+    (["update_schedule=episode", "env.num_envs=2"], "must be 1 with update_schedule=episode"),
 ]
 
 

@@ -124,6 +124,15 @@ def test_windows_match_a_plain_loop_over_terminations_truncations_and_open_episo
         np.testing.assert_array_equal(a.numpy(), tr["act"])
 
 
+def test_a_window_longer_than_every_episode_ends_with_them():
+    """n far past the episodes' lengths: the walk stops once every window has ended, with the same windows."""
+    n = 60
+    buffer = ReplayBuffer(1000, OBS, ACT, num_envs=2, seed=0, n_step=n, gamma=GAMMA)
+    history = drive(buffer, 40, [[(4, "terminated"), (6, "truncated")], [(2, "truncated")]])
+    refs = check_against_reference(all_windows(buffer), history, n)
+    assert max(r["m"] for r in refs) <= 6 and any(r["terminated"] for r in refs)
+
+
 @pytest.mark.parametrize("n", [3, 4])
 def test_windows_across_the_ring_wrap_read_no_overwritten_row(n):
     # 50 rows for 3 envs over 90 steps: the ring wraps several times, and windows cross the wrap point
@@ -247,7 +256,7 @@ def test_n_step_below_one_is_one_line(algo, value, tmp_path):
     result = train_cli(*TINY, f"algo={algo}", f"algo.n_step={value}", f"hydra.run.dir={tmp_path}")
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [f"error: algo.n_step={value} is not allowed: must be an integer "
-                                                  ">= 1 (1: one-step targets)"]
+                                                  "in [1, algo.buffer_size (1000000)] (1: one-step targets)"]
     assert not (tmp_path / ".hydra").exists() and not (tmp_path / "checkpoints").exists()  # nothing half-written
 
 
