@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import math
+import os
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
@@ -313,6 +314,23 @@ def register_schemas() -> None:
     cs.store(group="schema/noise", name="none", node=NoNoiseConfig)
 
 
+# Above this many torch threads MKL's strict mode stopped giving threads=1's numbers: from 22 threads on a 2-core
+# AVX2 EPYC (Pendulum, 256-256, batch 64), from 32 on another kind. More threads than cores only wait for each other.
+THREADS_MAX = 16
+
+
+def cores_available() -> int:
+    """The cores this process may run on (a SLURM job's or a container's share, not the machine's)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS
+        return os.cpu_count() or 1
+
+
+def most_threads() -> int:
+    return min(THREADS_MAX, max(4, 2 * cores_available()))
+
+
 def _require(ok: bool, key: str, allowed: str, value: Any) -> None:
     if not ok:
         raise ConfigError(f"{key}={value!r} is not allowed: must be {allowed}")
@@ -383,7 +401,10 @@ def validate(cfg: DictConfig) -> None:
     _require(cfg.eval.seed_offset >= 0, "eval.seed_offset", ">= 0", cfg.eval.seed_offset)
     _require(16 <= cfg.eval.video_size <= 2048, "eval.video_size", "in [16, 2048] pixels", cfg.eval.video_size)
     if cfg.threads is not None:
-        _require(cfg.threads >= 1, "threads", "an integer >= 1 or null (torch's default)", cfg.threads)
+        most = most_threads()
+        _require(1 <= cfg.threads <= most, "threads", f"an integer in [1, {most}] or null (torch's default): at most "
+                 f"twice the {cores_available()} cores here and {THREADS_MAX}, where a thread count still gives "
+                 "threads=1's numbers", cfg.threads)
     wandb = OmegaConf.select(cfg, "logger.wandb", default=None)
     if wandb is not None and wandb.mode is not None:
         _require(wandb.mode in WANDB_MODES, "logger.wandb.mode", f"one of {', '.join(WANDB_MODES)} or null",

@@ -66,6 +66,8 @@ CASES = [
                                              "in [1, algo.buffer_size (1000000)]"),
     (["algo.n_step=201"], "algo.n_step=201 is not allowed: must be <= 200, the length of Pendulum-v1's episodes"),
     (["algo=sac", "algo.n_step=100000000"], "algo.n_step=100000000 is not allowed"),
+    (["threads=1000"], "threads=1000 is not allowed: must be an integer in [1, "),
+    (["threads=0"], "threads=0 is not allowed"),
     (["update_schedule=epoch"], "update_schedule"),
     (["update_schedule=episode", "env.num_envs=2"], "must be 1 with update_schedule=episode"),
 ]

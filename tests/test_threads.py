@@ -251,3 +251,14 @@ def test_the_default_steps_down_while_other_processes_load_the_cores(tmp_path):
         assert 1 in thread_column(tmp_path / "shared"), thread_column(tmp_path / "shared")
     alone = run(tmp_path / "one", "algo=td3", "threads=1")
     assert (tmp_path / "shared" / "eval.csv").read_bytes() == (alone / "eval.csv").read_bytes()
+
+
+def test_thread_counts_past_what_they_can_mean_are_refused():
+    """More than twice the cores only waits; past THREADS_MAX MKL's strict mode gave other numbers (issue 43)."""
+    from rl_cli.schema import THREADS_MAX, ConfigError, cores_available, most_threads, validate
+
+    assert most_threads() == min(THREADS_MAX, max(4, 2 * cores_available()))
+    validate(compose_cfg([f"threads={most_threads()}"]))
+    with pytest.raises(ConfigError, match=rf"^threads={most_threads() + 1} is not allowed: must be an integer in "
+                                          rf"\[1, {most_threads()}\]"):
+        validate(compose_cfg([f"threads={most_threads() + 1}"]))
