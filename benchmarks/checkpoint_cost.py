@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from rl_cli.agents.td3 import TD3Agent
+from rl_cli.algorithms.td3.agent import TD3Agent
 from rl_cli.buffer import ReplayBuffer
 from rl_cli.checkpoint import Checkpointer, load
 from rl_cli.networks import Actor, CriticEnsemble

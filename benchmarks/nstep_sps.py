@@ -91,7 +91,7 @@ def inprocess_cost(threads: int, blocks: int = 10, per_block: int = 50) -> dict[
     processes disturb least."""
     import torch
 
-    from rl_cli.agents.td3 import TD3Agent
+    from rl_cli.algorithms.td3.agent import TD3Agent
     from rl_cli.networks import Actor, CriticEnsemble
     from rl_cli.normalizer import ObsNormalizer
 

@@ -1,4 +1,5 @@
-"""cfg -> components. The only module that turns config into objects (and the only caller of instantiate)."""
+"""cfg -> components. The only module that turns config into objects: components are named (algo.agent,
+noise.kind), never given as class paths, so no config can name code."""
 
 from __future__ import annotations
 
@@ -12,27 +13,21 @@ import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium.vector import VectorEnv
-from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from rl_cli.agents.base import Agent
-from rl_cli.agents.sac import SACAgent
-from rl_cli.agents.td3 import TD3Agent
+from rl_cli.algorithms import agent_name, algorithm, algorithms
+from rl_cli.algorithms.base import Agent
 from rl_cli.buffer import ReplayBuffer
 from rl_cli.checkpoint import Checkpointer, Resumable
 from rl_cli.envs import make_env, make_render_env, make_vector_env, probe_env
 from rl_cli.errors import CheckpointError, ConfigError
 from rl_cli.logger import RunLogger
-from rl_cli.networks import Actor, CriticEnsemble, GaussianActor
-from rl_cli.noise import ExplorationNoise
-from rl_cli.normalizer import ObsNormalizer
+from rl_cli.noise import NOISES, ExplorationNoise
 from rl_cli.precision import has_native_bf16
 from rl_cli.rng import device_change_note
-from rl_cli.schema import SAC_AGENT, TD3_AGENT, with_agent_target
+from rl_cli.schema import upgrade_saved_config
 from rl_cli.threads import ThreadGovernor, counts_invariant, torch_default_threads, user_fixed_count
 from rl_cli.trackers import TrackerSet, make_trackers
-
-ALLOWED_TARGET_PREFIX = "rl_cli."
 
 
 @dataclass
@@ -92,89 +87,27 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _targets(node: Any, key: str = "") -> list[tuple[str, str]]:
-    """Every _target_ in a config node, nested ones included, with its dotted key."""
-    found = []
-    if isinstance(node, dict):
-        for name, value in node.items():
-            full = f"{key}.{name}" if key else str(name)
-            if name == "_target_":
-                found.append((full, str(value)))
-            else:
-                found += _targets(value, full)
-    elif isinstance(node, list):
-        for i, value in enumerate(node):
-            found += _targets(value, f"{key}[{i}]")
-    return found
-
-
-def instantiate_safely(node: DictConfig, key: str, **kwargs: Any) -> Any:
-    """instantiate() restricted to rl_cli's own classes, so a tampered config cannot name arbitrary code.
-
-    Every _target_ in the node is checked, nested ones too: instantiate builds those recursively.
-    """
-    plain = OmegaConf.to_container(node, resolve=True)
-    targets = _targets(plain, key)
-    if not targets:
-        raise ConfigError(f"{key}._target_ is missing: only classes inside rl_cli may be built")
-    for where, target in targets:
-        if not target.startswith(ALLOWED_TARGET_PREFIX):
-            raise ConfigError(f"{where}={target!r} is not allowed: only classes inside rl_cli may be built")
-    return instantiate(node, **kwargs)
-
-
-def build_td3(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
-              noise: ExplorationNoise | None) -> TD3Agent:
-    net, algo = cfg.network, cfg.algo
-    hidden = list(net.hidden_sizes)
-    actor = Actor(obs_dim, act_dim, hidden, net.activation, net.layer_norm)
-    critic = CriticEnsemble(obs_dim, act_dim, hidden, algo.n_critics, net.activation, net.layer_norm)
-    normalizer = ObsNormalizer(obs_dim, enabled=algo.obs_norm, clip=algo.obs_norm_clip)
-    return TD3Agent(
-        actor, critic, normalizer, gamma=algo.gamma, tau=algo.tau, policy_delay=algo.policy_delay,
-        target_noise=algo.target_noise, target_noise_clip=algo.target_noise_clip, lr_actor=algo.lr_actor,
-        lr_critic=algo.lr_critic, critic_weight_decay=algo.critic_weight_decay, reward_scale=algo.reward_scale,
-        grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1, compile=cfg.compile, noise=noise,
-        precision=cfg.precision,
-    )
-
-
-def build_sac(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
-              noise: ExplorationNoise | None) -> SACAgent:
-    """SAC samples its own policy to explore: ``noise`` (none, checked by validate) is not used."""
-    net, algo = cfg.network, cfg.algo
-    hidden = list(net.hidden_sizes)
-    actor = GaussianActor(obs_dim, act_dim, hidden, net.activation, net.layer_norm, algo.log_std_min,
-                          algo.log_std_max)
-    critic = CriticEnsemble(obs_dim, act_dim, hidden, algo.n_critics, net.activation, net.layer_norm)
-    normalizer = ObsNormalizer(obs_dim, enabled=algo.obs_norm, clip=algo.obs_norm_clip)
-    return SACAgent(
-        actor, critic, normalizer, gamma=algo.gamma, tau=algo.tau, lr_actor=algo.lr_actor, lr_critic=algo.lr_critic,
-        lr_alpha=algo.lr_alpha, init_alpha=algo.init_alpha, autotune=algo.autotune,
-        target_entropy=algo.target_entropy, critic_weight_decay=algo.critic_weight_decay,
-        reward_scale=algo.reward_scale, grad_clip_norm=algo.grad_clip_norm, device=device, seed=cfg.seed + 1,
-        compile=cfg.compile, precision=cfg.precision,
-    )
-
-
-# algo._target_ -> its builder: the agent classes rl_cli builds (a config cannot name any other class)
-AGENT_BUILDERS = {TD3_AGENT: build_td3, SAC_AGENT: build_sac}
+def build_noise(cfg: DictConfig, num_envs: int, act_dim: int, seed: int) -> ExplorationNoise:
+    """The noise process noise.kind names, with the option's own keys (validate has checked both)."""
+    options = OmegaConf.to_container(cfg, resolve=True)
+    kind = options.pop("kind")
+    return NOISES[kind](num_envs=num_envs, act_dim=act_dim, seed=seed, **options)
 
 
 def build_agent(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
                 noise: ExplorationNoise | None = None) -> Agent:
-    """The agent that algo._target_ names (TD3 for configs saved before it existed)."""
-    target = str(cfg.algo.get("_target_", TD3_AGENT))
-    if target not in AGENT_BUILDERS:
-        raise ConfigError(f"algo._target_={target!r} is not allowed: one of {', '.join(AGENT_BUILDERS)}")
-    return AGENT_BUILDERS[target](cfg, obs_dim, act_dim, device, noise)
+    """The agent of the algorithm that algo.agent names (the registry: rl_cli/algorithms/)."""
+    agent = str(cfg.algo.get("agent", ""))
+    if agent_name(agent) is None:
+        raise ConfigError(f"algo.agent={agent!r} is not allowed: one of {', '.join(algorithms())}")
+    return algorithm(agent).build(cfg, obs_dim, act_dim, device, noise)
 
 
 def build_policy(config: dict[str, Any], agent_state: dict[str, Any], obs_dim: int, act_dim: int,
                  device: str = "cpu") -> Agent:
     """A saved agent (weights and observation normaliser) from a checkpoint's config, for evaluation."""
     # acting is fp32 in every precision (precision.py): only the updates use bf16
-    cfg = OmegaConf.create({**with_agent_target(config), "compile": False, "precision": "fp32"})
+    cfg = OmegaConf.create({**upgrade_saved_config(config), "compile": False, "precision": "fp32"})
     agent = build_agent(cfg, obs_dim, act_dim, resolve_device(device))
     load_agent_state(agent, agent_state, "the checkpoint")
     return agent
@@ -267,7 +200,7 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     check_n_step_fits(cfg.algo.get("n_step", 1), eval_env)
     obs_dim = int(np.prod(envs.single_observation_space.shape))
     act_dim = int(np.prod(envs.single_action_space.shape))
-    noise = instantiate_safely(cfg.noise, "noise", num_envs=env_cfg.num_envs, act_dim=act_dim, seed=cfg.seed + 3)
+    noise = build_noise(cfg.noise, num_envs=env_cfg.num_envs, act_dim=act_dim, seed=cfg.seed + 3)
     agent = build_agent(cfg, obs_dim, act_dim, device, noise)
     if resume is not None:
         load_agent_state(agent, resume.state["agent"], resume.path)

@@ -29,3 +29,9 @@ class WriteError(OSError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else "write failed"
+
+
+def require(ok: bool, key: str, allowed: str, value: object) -> None:
+    """The one-line refusal of a config value: ``key=value is not allowed: must be <allowed>``."""
+    if not ok:
+        raise ConfigError(f"{key}={value!r} is not allowed: must be {allowed}")

@@ -13,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from rl_cli.agents.base import Agent
+from rl_cli.algorithms.base import Agent
 
 
 @dataclass

@@ -94,3 +94,7 @@ class NoNoise(ExplorationNoise):
 
     def sample(self, step: int) -> np.ndarray:
         return np.zeros((self.num_envs, self.act_dim), dtype=np.float32)
+
+
+# noise.kind -> its class (rl_cli/schema.py holds the same names' schemas)
+NOISES: dict[str, type[ExplorationNoise]] = {"gaussian": GaussianNoise, "ou": OrnsteinUhlenbeckNoise, "none": NoNoise}

@@ -10,15 +10,16 @@ import functools
 import hashlib
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from enum import Enum
 from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf, open_dict
 
-from rl_cli.errors import ConfigError
+from rl_cli.algorithms import agent_name, algorithm, algorithms
+from rl_cli.errors import ConfigError, require
 
 
 class Activation(str, Enum):
@@ -51,66 +52,6 @@ class Precision(str, Enum):
     bf16 = "bf16"
 
 
-TD3_AGENT = "rl_cli.agents.td3.TD3Agent"
-SAC_AGENT = "rl_cli.agents.sac.SACAgent"
-
-
-@dataclass
-class TD3Config:
-    """TD3 hyper-parameters; DDPG is the same agent with n_critics=1, policy_delay=1, target_noise=0."""
-
-    _target_: str = TD3_AGENT  # the agent class; the builder maps it, only rl_cli's agents are allowed
-    name: str = "td3"
-    gamma: float = 0.99
-    tau: float = 0.005
-    batch_size: int = 256
-    buffer_size: int = 1_000_000
-    lr_actor: float = 3e-4
-    lr_critic: float = 3e-4
-    critic_weight_decay: float = 0.0
-    policy_delay: int = 2
-    target_noise: float = 0.2
-    target_noise_clip: float = 0.5
-    n_critics: int = 2
-    utd: float = 1.0
-    obs_norm: bool = False
-    obs_norm_clip: float = 10.0
-    reward_scale: float = 1.0
-    grad_clip_norm: float | None = None
-    n_step: int = 1  # n-step returns: rewards summed over up to n steps, bootstrap with gamma^m
-
-
-AlgoConfig = TD3Config  # the name before SAC arrived
-
-
-@dataclass
-class SACConfig:
-    """SAC hyper-parameters (the SAC papers' defaults); it explores by sampling its policy, so noise must be none."""
-
-    _target_: str = SAC_AGENT
-    name: str = "sac"
-    gamma: float = 0.99
-    tau: float = 0.005
-    batch_size: int = 256
-    buffer_size: int = 1_000_000
-    lr_actor: float = 3e-4
-    lr_critic: float = 3e-4
-    lr_alpha: float = 3e-4
-    init_alpha: float = 1.0
-    autotune: bool = True  # learn alpha towards target_entropy; false keeps alpha = init_alpha
-    target_entropy: float | None = None  # null: -|A| (the follow-up paper's heuristic)
-    log_std_min: float = -5.0
-    log_std_max: float = 2.0
-    critic_weight_decay: float = 0.0
-    n_critics: int = 2
-    utd: float = 1.0
-    obs_norm: bool = False
-    obs_norm_clip: float = 10.0
-    reward_scale: float = 1.0
-    grad_clip_norm: float | None = None
-    n_step: int = 1  # n-step returns: rewards summed over up to n steps, bootstrap with gamma^m
-
-
 @dataclass
 class NetworkConfig:
     hidden_sizes: list[int] = field(default_factory=lambda: [256, 256])
@@ -129,7 +70,7 @@ class EnvConfig:
 
 @dataclass
 class GaussianNoiseConfig:
-    _target_: str = "rl_cli.noise.GaussianNoise"
+    kind: str = "gaussian"
     sigma: float = 0.1
     sigma_final: float | None = None
     decay_steps: int | None = None
@@ -137,7 +78,7 @@ class GaussianNoiseConfig:
 
 @dataclass
 class OUNoiseConfig(GaussianNoiseConfig):
-    _target_: str = "rl_cli.noise.OrnsteinUhlenbeckNoise"
+    kind: str = "ou"
     sigma: float = 0.2
     theta: float = 0.15
     dt: float = 1.0
@@ -145,8 +86,15 @@ class OUNoiseConfig(GaussianNoiseConfig):
 
 @dataclass
 class NoNoiseConfig:
-    _target_: str = "rl_cli.noise.NoNoise"
+    kind: str = "none"
     sigma: float = 0.0
+
+
+# noise.kind -> its schema (the builder maps the same names to rl_cli/noise.py's classes)
+NOISE_SCHEMAS = {"gaussian": GaussianNoiseConfig, "ou": OUNoiseConfig, "none": NoNoiseConfig}
+# how older saved configs named a noise: its class path (noise._target_)
+NOISE_ALIASES = {"rl_cli.noise.GaussianNoise": "gaussian", "rl_cli.noise.OrnsteinUhlenbeckNoise": "ou",
+                 "rl_cli.noise.NoNoise": "none"}
 
 
 @dataclass
@@ -207,7 +155,7 @@ WANDB_MODES = ("online", "offline", "disabled")
 
 @dataclass
 class TrainConfig:
-    algo: Any = MISSING  # typed by the chosen option's schema (TD3Config or SACConfig)
+    algo: Any = MISSING  # typed by the chosen algorithm's schema (rl_cli/algorithms/<agent>/)
     noise: Any = MISSING
     network: NetworkConfig = MISSING
     env: EnvConfig = MISSING
@@ -307,11 +255,10 @@ def register_schemas() -> None:
         OmegaConf.register_new_resolver("by_task", _by_task_resolver)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
-    cs.store(group="schema/algo", name="td3", node=TD3Config)
-    cs.store(group="schema/algo", name="sac", node=SACConfig)
-    cs.store(group="schema/noise", name="gaussian", node=GaussianNoiseConfig)
-    cs.store(group="schema/noise", name="ou", node=OUNoiseConfig)
-    cs.store(group="schema/noise", name="none", node=NoNoiseConfig)
+    for spec in algorithms().values():
+        cs.store(group="schema/algo", name=spec.agent, node=spec.config)
+    for kind, node in NOISE_SCHEMAS.items():
+        cs.store(group="schema/noise", name=kind, node=node)
 
 
 # Above this many torch threads MKL's strict mode stopped giving threads=1's numbers: from 22 threads on a 2-core
@@ -331,14 +278,11 @@ def most_threads() -> int:
     return min(THREADS_MAX, max(4, 2 * cores_available()))
 
 
-def _require(ok: bool, key: str, allowed: str, value: Any) -> None:
-    if not ok:
-        raise ConfigError(f"{key}={value!r} is not allowed: must be {allowed}")
 
 
 def _check_positive(cfg: DictConfig, key: str) -> None:
     value = OmegaConf.select(cfg, key)
-    _require(value is not None and value > 0, key, "> 0", value)
+    require(value is not None and value > 0, key, "> 0", value)
 
 
 _DEFAULT_OPTION = {"algo": "td3", "noise": "gaussian", "network": "mlp", "env": "hopper"}
@@ -369,101 +313,104 @@ def validate(cfg: DictConfig) -> None:
                               f"e.g. {group}={_DEFAULT_OPTION[group]}")
     plain = OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)
     for key, value in _float_leaves({k: v for k, v in plain.items() if k != "hydra"}):
-        _require(math.isfinite(value), key, "a finite number", value)
-    _require(0 <= cfg.seed <= SEED_MAX, "seed", f"an integer in [0, {SEED_MAX}]", cfg.seed)
+        require(math.isfinite(value), key, "a finite number", value)
+    require(0 <= cfg.seed <= SEED_MAX, "seed", f"an integer in [0, {SEED_MAX}]", cfg.seed)
     algo = cfg.algo
     for key in ("algo.lr_actor", "algo.lr_critic", "algo.batch_size", "algo.buffer_size", "algo.utd",
                 "algo.reward_scale", "algo.obs_norm_clip", "total_steps", "eval.every", "eval.episodes",
                 "checkpoint.every", "log.every", "env.num_envs"):
         _check_positive(cfg, key)
-    _require(0.0 <= algo.gamma < 1.0, "algo.gamma", "in [0, 1)", algo.gamma)
-    _require(0.0 < algo.tau <= 1.0, "algo.tau", "in (0, 1]", algo.tau)
-    _require(algo.n_critics >= 1, "algo.n_critics", "an integer >= 1", algo.n_critics)
-    _require(1 <= algo.get("n_step", 1) <= algo.buffer_size, "algo.n_step",
+    require(0.0 <= algo.gamma < 1.0, "algo.gamma", "in [0, 1)", algo.gamma)
+    require(0.0 < algo.tau <= 1.0, "algo.tau", "in (0, 1]", algo.tau)
+    require(algo.n_critics >= 1, "algo.n_critics", "an integer >= 1", algo.n_critics)
+    require(1 <= algo.get("n_step", 1) <= algo.buffer_size, "algo.n_step",
              f"an integer in [1, algo.buffer_size ({algo.buffer_size})] (1: one-step targets)", algo.get("n_step", 1))
-    _require(algo.critic_weight_decay >= 0, "algo.critic_weight_decay", ">= 0", algo.critic_weight_decay)
+    require(algo.critic_weight_decay >= 0, "algo.critic_weight_decay", ">= 0", algo.critic_weight_decay)
     if algo.grad_clip_norm is not None:
-        _require(algo.grad_clip_norm > 0, "algo.grad_clip_norm", "> 0 or null (off)", algo.grad_clip_norm)
-    _require(algo.batch_size <= algo.buffer_size, "algo.batch_size",
+        require(algo.grad_clip_norm > 0, "algo.grad_clip_norm", "> 0 or null (off)", algo.grad_clip_norm)
+    require(algo.batch_size <= algo.buffer_size, "algo.batch_size",
              f"<= algo.buffer_size ({algo.buffer_size})", algo.batch_size)
-    _require(algo.buffer_size >= 4 * cfg.env.num_envs, "algo.buffer_size",
+    require(algo.buffer_size >= 4 * cfg.env.num_envs, "algo.buffer_size",
              f">= 4 * env.num_envs ({4 * cfg.env.num_envs})", algo.buffer_size)
-    target = str(algo.get("_target_", TD3_AGENT))
-    _require(target in _ALGO_CHECKS, "algo._target_", f"one of rl_cli's agents: {', '.join(_ALGO_CHECKS)}", target)
-    _ALGO_CHECKS[target](cfg)
-    _require(cfg.learning_starts >= 0, "learning_starts", ">= 0", cfg.learning_starts)
-    _require(cfg.learning_starts >= algo.batch_size, "learning_starts",
+    agent = str(algo.get("agent", ""))
+    require(agent in algorithms(), "algo.agent", f"one of rl_cli's algorithms: {', '.join(algorithms())}", agent)
+    algorithm(agent).check(cfg)
+    require(cfg.learning_starts >= 0, "learning_starts", ">= 0", cfg.learning_starts)
+    require(cfg.learning_starts >= algo.batch_size, "learning_starts",
              f">= algo.batch_size ({algo.batch_size}) so the first batch is full", cfg.learning_starts)
     if cfg.update_schedule == UpdateSchedule.episode:
-        _require(cfg.env.num_envs == 1, "env.num_envs", "1 with update_schedule=episode (a burst per episode's end "
+        require(cfg.env.num_envs == 1, "env.num_envs", "1 with update_schedule=episode (a burst per episode's end "
                  "of one env)", cfg.env.num_envs)
-    _require(cfg.checkpoint.keep >= 1, "checkpoint.keep", "an integer >= 1", cfg.checkpoint.keep)
-    _require(cfg.eval.seed_offset >= 0, "eval.seed_offset", ">= 0", cfg.eval.seed_offset)
-    _require(16 <= cfg.eval.video_size <= 2048, "eval.video_size", "in [16, 2048] pixels", cfg.eval.video_size)
+    require(cfg.checkpoint.keep >= 1, "checkpoint.keep", "an integer >= 1", cfg.checkpoint.keep)
+    require(cfg.eval.seed_offset >= 0, "eval.seed_offset", ">= 0", cfg.eval.seed_offset)
+    require(16 <= cfg.eval.video_size <= 2048, "eval.video_size", "in [16, 2048] pixels", cfg.eval.video_size)
     if cfg.threads is not None:
         most = most_threads()
-        _require(1 <= cfg.threads <= most, "threads", f"an integer in [1, {most}] or null (torch's default): at most "
+        require(1 <= cfg.threads <= most, "threads", f"an integer in [1, {most}] or null (torch's default): at most "
                  f"twice the {cores_available()} cores here and {THREADS_MAX}, where a thread count still gives "
                  "threads=1's numbers", cfg.threads)
     wandb = OmegaConf.select(cfg, "logger.wandb", default=None)
     if wandb is not None and wandb.mode is not None:
-        _require(wandb.mode in WANDB_MODES, "logger.wandb.mode", f"one of {', '.join(WANDB_MODES)} or null",
+        require(wandb.mode in WANDB_MODES, "logger.wandb.mode", f"one of {', '.join(WANDB_MODES)} or null",
                  wandb.mode)
     hidden = list(cfg.network.hidden_sizes)
-    _require(len(hidden) >= 1 and all(h >= 1 for h in hidden), "network.hidden_sizes",
+    require(len(hidden) >= 1 and all(h >= 1 for h in hidden), "network.hidden_sizes",
              "a non-empty list of positive integers", hidden)
     noise = cfg.noise
-    _require(noise.sigma >= 0, "noise.sigma", ">= 0", noise.sigma)
+    kind = noise.get("kind")
+    require(kind in NOISE_SCHEMAS, "noise.kind", f"one of {', '.join(NOISE_SCHEMAS)}", kind)
+    known = [f.name for f in fields(NOISE_SCHEMAS[kind])]
+    if unknown := sorted(set(noise) - set(known)):
+        raise ConfigError(f"noise.{unknown[0]}: noise={kind} has no such key (its keys: {', '.join(known)})")
+    require(noise.sigma >= 0, "noise.sigma", ">= 0", noise.sigma)
     if "sigma_final" in noise and (noise.sigma_final is None) != (noise.decay_steps is None):
         raise ConfigError("noise.sigma_final and noise.decay_steps must be set together (or both null)")
     if "sigma_final" in noise and noise.sigma_final is not None:
-        _require(noise.sigma_final >= 0, "noise.sigma_final", ">= 0", noise.sigma_final)
-        _require(noise.decay_steps > 0, "noise.decay_steps", "> 0", noise.decay_steps)
+        require(noise.sigma_final >= 0, "noise.sigma_final", ">= 0", noise.sigma_final)
+        require(noise.decay_steps > 0, "noise.decay_steps", "> 0", noise.decay_steps)
     if "theta" in noise:
-        _require(noise.theta > 0, "noise.theta", "> 0", noise.theta)
-        _require(noise.dt > 0, "noise.dt", "> 0", noise.dt)
+        require(noise.theta > 0, "noise.theta", "> 0", noise.theta)
+        require(noise.dt > 0, "noise.dt", "> 0", noise.dt)
     if cfg.env.max_episode_steps is not None:
-        _require(cfg.env.max_episode_steps >= 1, "env.max_episode_steps", ">= 1 or null",
+        require(cfg.env.max_episode_steps >= 1, "env.max_episode_steps", ">= 1 or null",
                  cfg.env.max_episode_steps)
 
 
-def _check_td3(cfg: DictConfig) -> None:
-    algo = cfg.algo
-    _require(algo.policy_delay >= 1, "algo.policy_delay", "an integer >= 1", algo.policy_delay)
-    _require(algo.target_noise >= 0, "algo.target_noise", ">= 0 (0 turns smoothing off)", algo.target_noise)
-    _require(algo.target_noise_clip >= 0, "algo.target_noise_clip", ">= 0", algo.target_noise_clip)
-
-
-def _check_sac(cfg: DictConfig) -> None:
-    algo = cfg.algo
-    _check_positive(cfg, "algo.lr_alpha")
-    _check_positive(cfg, "algo.init_alpha")
-    _require(algo.log_std_min < algo.log_std_max, "algo.log_std_min", f"< algo.log_std_max ({algo.log_std_max})",
-             algo.log_std_min)
-    noise = str(cfg.noise.get("_target_", ""))
-    if not noise.endswith(".NoNoise"):
-        raise ConfigError(f"noise: {algo.name} explores by sampling its own policy, so exploration noise would be "
-                          f"added on top of it ({noise.rsplit('.', 1)[-1]}): leave noise at its default for this "
-                          "algorithm (noise=none)")
-
-
-_ALGO_CHECKS = {TD3_AGENT: _check_td3, SAC_AGENT: _check_sac}
-
-
-def with_agent_target(config: dict[str, Any]) -> dict[str, Any]:
-    """A saved config from before SAC (no algo._target_) names the only agent there was: TD3; one from before
-    n-step returns (no algo.n_step) made one-step targets."""
+def upgrade_saved_config(config: dict[str, Any]) -> dict[str, Any]:
+    """A saved config as today's code reads it. Older ones named the agent and the noise by their class paths
+    (algo._target_, none before SAC: TD3; noise._target_), had no n-step returns (one-step targets) and updated
+    after every step."""
+    upgraded = {"update_schedule": "step", **config}
     algo = config.get("algo")
-    if not isinstance(algo, dict) or ("_target_" in algo and "n_step" in algo):
-        return config
-    return {**config, "algo": {"_target_": TD3_AGENT, "n_step": 1, **algo}}
+    if isinstance(algo, dict):
+        algo = dict(algo)
+        if "agent" not in algo:
+            saved = str(algo.pop("_target_", "rl_cli.agents.td3.TD3Agent"))
+            algo = {"agent": agent_name(saved) or saved, **algo}  # a name no algorithm has is refused by the builder
+        upgraded["algo"] = {**algo, "n_step": algo.get("n_step", 1)}
+    noise = config.get("noise")
+    if isinstance(noise, dict) and "kind" not in noise:
+        saved = str(noise.get("_target_"))
+        rest = {key: value for key, value in noise.items() if key != "_target_"}
+        upgraded["noise"] = {"kind": NOISE_ALIASES.get(saved, saved), **rest}
+    return upgraded
+
+
+def upgrade_composed(cfg: DictConfig) -> DictConfig:
+    """A config composed from an older run's saved .hydra/config.yaml (--config-path), named as today's."""
+    plain = OmegaConf.to_container(cfg, resolve=False)
+    upgraded = upgrade_saved_config(plain)
+    if upgraded != plain:
+        with open_dict(cfg):
+            for key in ("update_schedule", "algo", "noise"):
+                if key in upgraded:
+                    cfg[key] = upgraded[key]
+    return cfg
 
 
 # Keys that must match between a checkpoint and the run that resumes it; the rest (total_steps, eval, log,
 # checkpoint, device, threads, precision, compile, resume) may change.
 RESUME_MUST_MATCH = ("seed", "algo", "network", "env", "noise", "learning_starts", "update_schedule")
-# What a key missing from a saved config meant when it was saved (the key came later with this default).
-SAVED_DEFAULTS = {"update_schedule": "step"}
 
 
 def flatten(prefix: str, value: Any) -> dict[str, Any]:
@@ -478,8 +425,7 @@ def flatten(prefix: str, value: Any) -> dict[str, Any]:
 def check_resume_compatible(saved: dict[str, Any], current: dict[str, Any]) -> None:
     """Raise ConfigError naming the first key where the checkpoint's config and this run's config differ."""
     for section in RESUME_MUST_MATCH:
-        old = flatten(section, saved.get(section, SAVED_DEFAULTS.get(section)))
-        new = flatten(section, current.get(section, SAVED_DEFAULTS.get(section)))
+        old, new = flatten(section, saved.get(section)), flatten(section, current.get(section))
         for key in sorted(old.keys() | new.keys()):
             if old.get(key) != new.get(key):
                 raise ConfigError(f"resume: the checkpoint was made with {key}={old.get(key)!r} but this run has "

@@ -33,7 +33,13 @@ from rl_cli.rundir import (
     start_logs_clean,
 )
 from rl_cli.runs import FAILURE_FILE, REFUSED_FILE, STOP_FILE, write_failure
-from rl_cli.schema import check_resume_compatible, register_schemas, validate, with_agent_target
+from rl_cli.schema import (
+    check_resume_compatible,
+    register_schemas,
+    upgrade_composed,
+    upgrade_saved_config,
+    validate,
+)
 from rl_cli.signals import GracefulStop, StopRequested, SweepStopped
 from rl_cli.sweepstop import JobGuard
 
@@ -50,6 +56,7 @@ def _show_tracebacks() -> bool:
 
 def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
     """Train one run into run_dir (Hydra's output dir by default) and return its final eval return mean."""
+    cfg = upgrade_composed(cfg)  # an older run's saved config (--config-path) names its parts as they were
     validate(cfg)  # before torch, gymnasium and TensorBoard load: a bad value answers fast
     _stop_if_signalled()
     run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
@@ -73,7 +80,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
     other_source = resumable is not None and (resumable.source_run is None
                                               or resumable.source_run.resolve() != run_dir.resolve())
     if resumable is not None:
-        check_resume_compatible(with_agent_target(resumable.state["config"]),
+        check_resume_compatible(upgrade_saved_config(resumable.state["config"]),
                                 OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
         if other_source and existing:
             raise RunDirRefused(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): continue "

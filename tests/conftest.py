@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 import subprocess
@@ -27,6 +28,16 @@ from rl_cli.schema import register_schemas
 
 REPO = Path(__file__).resolve().parents[1]
 RL_TRAIN = Path(sys.executable).parent / "rl-train"
+
+@functools.cache
+def algo_options() -> list[str]:
+    """Every conf/algo option whose algorithm is registered (rl_cli/algorithms/): the tests that promise something
+    of every algorithm (thread invariance, resume, export, portability, learning) take their list from here."""
+    from rl_cli.algorithms import algorithms
+
+    options = sorted(p.stem for p in (CONF_DIR / "algo").glob("*.yaml"))
+    return [name for name in options if compose_cfg([f"algo={name}"]).algo.agent in algorithms()]
+
 
 # A few hundred steps on Pendulum: enough to exercise warm-up, updates, eval, logs and checkpoints.
 TINY = ["env=pendulum", "total_steps=400", "learning_starts=200", "algo.batch_size=64", "eval.every=200",

@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from rl_cli.agents.td3 import TD3Agent
+from rl_cli.algorithms.td3.agent import TD3Agent
 from rl_cli.buffer import Batch
 from rl_cli.networks import Actor, CriticEnsemble, ensemble_linear
 from rl_cli.normalizer import ObsNormalizer

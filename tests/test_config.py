@@ -73,7 +73,7 @@ def test_experiment_ddpg_lillicrap():
     assert (cfg.algo.lr_actor, cfg.algo.lr_critic, cfg.algo.critic_weight_decay) == (1e-4, 1e-3, 1e-2)
     assert (cfg.algo.batch_size, cfg.algo.tau) == (64, 1e-3)
     assert (cfg.noise.theta, cfg.noise.sigma) == (0.15, 0.2)
-    assert OmegaConf.select(cfg, "noise._target_") == "rl_cli.noise.OrnsteinUhlenbeckNoise"
+    assert OmegaConf.select(cfg, "noise.kind") == "ou"
 
 
 # The papers' presets: (preset, task) -> (algorithm, learning_starts) as the papers' code ran that task
@@ -94,7 +94,7 @@ def test_paper_presets_take_each_tasks_own_start(preset, task):
     assert (cfg.algo.name, cfg.learning_starts) == (algo, starts)
     if preset == "sac_haarnoja":
         assert (cfg.update_schedule, cfg.algo.lr_alpha, list(cfg.network.hidden_sizes)) == ("step", 3e-4, [256, 256])
-        assert OmegaConf.select(cfg, "noise._target_") == "rl_cli.noise.NoNoise"
+        assert OmegaConf.select(cfg, "noise.kind") == "none"
     else:
         assert cfg.update_schedule == "episode" and list(cfg.network.hidden_sizes) == [400, 300]
         assert (cfg.algo.lr_actor, cfg.algo.lr_critic, cfg.algo.batch_size, cfg.noise.sigma) == (1e-3, 1e-3, 100, 0.1)
@@ -139,8 +139,8 @@ def test_sac_defaults_are_the_sac_papers_and_select_no_noise():
     assert (algo.gamma, algo.tau, algo.init_alpha, algo.n_critics) == (0.99, 0.005, 1.0, 2)
     assert algo.autotune is True and algo.target_entropy is None
     assert list(cfg.network.hidden_sizes) == [256, 256]
-    assert OmegaConf.select(cfg, "noise._target_") == "rl_cli.noise.NoNoise"
-    assert OmegaConf.select(compose_cfg(["algo=td3"]), "noise._target_") == "rl_cli.noise.GaussianNoise"
+    assert OmegaConf.select(cfg, "noise.kind") == "none"
+    assert OmegaConf.select(compose_cfg(["algo=td3"]), "noise.kind") == "gaussian"
 
 
 def test_sac_optuna_search_space_composes():
@@ -157,3 +157,19 @@ def test_sac_optuna_search_space_composes():
                                    "algo.batch_size"}
     assert all(OmegaConf.select(cfg, key) is not None for key in sweeper.params)  # every searched key is SAC's
 
+
+
+def test_every_algorithm_is_registered_with_its_option_and_the_shared_base():
+    """The registry (rl_cli/algorithms/) names every algorithm; each has its conf/algo option, a config on the
+    shared base, and the old class path its checkpoints carried maps back to it."""
+    from rl_cli.algorithms import MODULES, OffPolicyConfig, agent_name, algorithms
+
+    from .conftest import algo_options
+
+    assert len(algorithms()) == len(MODULES) and {"td3", "sac"} <= set(algorithms())
+    for name, spec in algorithms().items():
+        assert issubclass(spec.config, OffPolicyConfig) and spec.config().agent == name
+        assert (CONF_DIR / "algo" / f"{name}.yaml").is_file() and name in algo_options()
+        assert all(agent_name(alias) == name for alias in spec.aliases)
+    assert agent_name("rl_cli.agents.td3.TD3Agent") == "td3" and agent_name("os.system") is None
+    assert set(algo_options()) == set(GROUPS["algo"])

@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from rl_cli.agents.td3 import TD3Agent
+from rl_cli.algorithms.td3.agent import TD3Agent
 from rl_cli.buffer import Batch
 from rl_cli.networks import Actor, CriticEnsemble
 from rl_cli.normalizer import ObsNormalizer

@@ -21,7 +21,7 @@ from rl_cli.envs import make_env
 from rl_cli.policy import rescale_constants
 
 from .asym_env import HIGH, LOW
-from .conftest import REPO, eval_cli, run_cli, run_in_process, train_cli
+from .conftest import REPO, algo_options, eval_cli, run_cli, run_in_process, train_cli
 
 ENV_ID = "tests.asym_env:AsymmetricBounds-v0"
 RUN = ["env=pendulum", f"env.id={ENV_ID}", "total_steps=300", "learning_starts=100", "algo.batch_size=32",
@@ -30,7 +30,7 @@ RUN = ["env=pendulum", f"env.id={ENV_ID}", "total_steps=300", "learning_starts=1
 # two cases in make test-fast, all six in make test
 FAST = {("td3", True), ("sac", False)}
 CASES = [pytest.param(algo, norm, marks=() if (algo, norm) in FAST else pytest.mark.slow)
-         for algo in ("td3", "ddpg", "sac") for norm in (False, True)]
+         for algo in algo_options() for norm in (False, True)]
 RL_EXPORT = Path(sys.executable).parent / "rl-export"
 
 

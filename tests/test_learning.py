@@ -24,7 +24,7 @@ import pytest
 
 from rl_cli.train import train
 
-from .conftest import compose_cfg
+from .conftest import algo_options, compose_cfg
 
 pytestmark = pytest.mark.slow
 
@@ -46,7 +46,7 @@ def test_quickstart_solves_inverted_pendulum(tmp_path):
     assert final >= 900, f"TD3 on InvertedPendulum-v5 eval returns: {returns}"
 
 
-@pytest.mark.parametrize("algo", ["td3", "ddpg", "sac"])
+@pytest.mark.parametrize("algo", algo_options())
 def test_pendulum_10k_steps(algo, tmp_path):
     final = train(compose_cfg([*PENDULUM, f"algo={algo}"]), run_dir=tmp_path)
     assert final >= -250, f"{algo} on Pendulum-v1 reached {final:.1f} after 10k steps"

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from rl_cli.agents.sac import SACAgent
-from rl_cli.agents.td3 import TD3Agent
+from rl_cli.algorithms.sac.agent import SACAgent
+from rl_cli.algorithms.td3.agent import TD3Agent
 from rl_cli.buffer import Batch, ReplayBuffer
 from rl_cli.networks import Actor, CriticEnsemble, GaussianActor
 from rl_cli.normalizer import ObsNormalizer

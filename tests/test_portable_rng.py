@@ -16,7 +16,7 @@ import torch
 from rl_cli.checkpoint import load
 from rl_cli.rng import STATE_BYTES, device_change_note, load_generator, save_generator, saved_device
 
-from .conftest import eval_cli, run_in_process, train_cli
+from .conftest import algo_options, eval_cli, run_in_process, train_cli
 
 RUN = ["env=pendulum", "total_steps=300", "learning_starts=100", "algo.batch_size=32", "eval.every=150",
        "eval.episodes=2", "log.every=100", "checkpoint.every=150", "log.progress=false", "threads=1",
@@ -86,7 +86,8 @@ def as_if_trained_on_cuda(source: Path, target: Path) -> Path:
     return target / "checkpoints" / step.name
 
 
-@pytest.mark.parametrize("algo", ["td3", pytest.param("sac", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("algo", [pytest.param(a, marks=() if a == "td3" else pytest.mark.slow) for a in algo_options()
+                                  if a != "ddpg"])  # ddpg is a td3 configuration: td3's case covers its code
 def test_a_gpu_checkpoint_evaluates_exports_and_resumes_on_cpu(algo, tmp_path):
     from rl_cli.export import cli as export_entry
 

@@ -7,12 +7,12 @@ import pytest
 import torch
 
 from rl_cli import build as build_module
-from rl_cli.agents.sac import SACAgent
-from rl_cli.agents.td3 import TD3Agent
+from rl_cli.algorithms.sac.agent import SACAgent
+from rl_cli.algorithms.td3.agent import TD3Agent
 from rl_cli.buffer import Batch
 from rl_cli.build import build_agent
 
-from .conftest import TINY, compose_cfg, train_cli
+from .conftest import TINY, algo_options, compose_cfg, train_cli
 
 OBS, ACT, B = 5, 2, 32
 
@@ -41,7 +41,7 @@ def linear_output_dtypes(agent) -> tuple[list[torch.dtype], list[torch.dtype]]:
     return hidden, output
 
 
-@pytest.mark.parametrize("algo", ["td3", "sac", "ddpg"])
+@pytest.mark.parametrize("algo", algo_options())
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_update_matmuls_follow_precision_and_everything_else_is_fp32(algo, precision):
     agent = agent_for(algo, precision)

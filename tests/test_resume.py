@@ -15,7 +15,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from rl_cli.checkpoint import FORMAT, Checkpointer, CheckpointError, load
 from rl_cli.train import train
 
-from .conftest import RL_TRAIN, TINY, compose_cfg, run_cli, train_cli
+from .conftest import RL_TRAIN, TINY, algo_options, compose_cfg, run_cli, train_cli
 
 BASE = ["total_steps=900", "learning_starts=200", "algo.batch_size=64", "eval.every=300", "eval.episodes=2",
         "log.every=100", "checkpoint.every=300", "log.progress=false", "threads=1"]
@@ -31,6 +31,9 @@ CASES = {
     # the kill lands mid-episode with updates owed to its end (checkpoints at 300 and 600 of 200-step episodes)
     "td3-episode-updates": ["env=pendulum", "algo=td3", "update_schedule=episode"],
 }
+# every other registered algorithm on Pendulum with its defaults
+CASES.update({f"{a}-pendulum": ["env=pendulum", f"algo={a}"] for a in algo_options()
+              if not any(f"algo={a}" in args for args in CASES.values())})
 
 
 def start(args: list[str]) -> subprocess.Popen:
@@ -174,14 +177,31 @@ def test_tampered_saved_config_cannot_name_code(tmp_path):
     assert train_cli(*TINY, f"hydra.run.dir={run}").returncode == 0
     saved = run / ".hydra" / "config.yaml"
     marker = tmp_path / "pwned"
-    text = saved.read_text().replace("_target_: rl_cli.noise.GaussianNoise", "_target_: os.system")
+    text = saved.read_text().replace("kind: gaussian", "_target_: os.system")
     saved.write_text(text + "\n# tampered\n")
     assert "os.system" in saved.read_text()
     again = train_cli("--config-path", str(run / ".hydra"), "--config-name", "config",
                       f"hydra.run.dir={tmp_path / 'again'}", f"+noise.command=touch {marker}")
     assert again.returncode == 2
-    assert "only classes inside rl_cli" in again.stderr.strip().splitlines()[-1]
+    assert "noise.kind='os.system' is not allowed" in again.stderr.strip().splitlines()[-1]
     assert not marker.exists()
+
+
+def test_an_older_runs_saved_config_runs_again_as_it_did(tmp_path):
+    """A saved config from before the registry named the agent and the noise by class path: rerun through
+    --config-path it gives the same run (the names map through the alias tables)."""
+    run = tmp_path / "run"
+    assert train_cli(*TINY, f"hydra.run.dir={run}").returncode == 0
+    saved = run / ".hydra" / "config.yaml"
+    old = (saved.read_text().replace("agent: td3", "_target_: rl_cli.agents.td3.TD3Agent")
+           .replace("kind: gaussian", "_target_: rl_cli.noise.GaussianNoise").replace("update_schedule: step\n", ""))
+    assert "rl_cli.agents.td3.TD3Agent" in old and "update_schedule" not in old
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "config.yaml").write_text(old)
+    again = train_cli("--config-path", str(tmp_path / "old"), "--config-name", "config",
+                      f"hydra.run.dir={tmp_path / 'again'}")
+    assert again.returncode == 0, again.stderr
+    assert (tmp_path / "again" / "eval.csv").read_text() == (run / "eval.csv").read_text()
 
 
 def test_incompatible_resume_is_refused(tmp_path):

@@ -10,7 +10,7 @@ import torch
 from torch import nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
-from rl_cli.agents.sac import SACAgent
+from rl_cli.algorithms.sac.agent import SACAgent
 from rl_cli.buffer import Batch
 from rl_cli.networks import CriticEnsemble, GaussianActor, squashed_gaussian_log_prob
 from rl_cli.normalizer import ObsNormalizer

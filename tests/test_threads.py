@@ -30,7 +30,7 @@ from rl_cli.threads import (
     user_fixed_count,
 )
 
-from .conftest import RL_TRAIN, compose_cfg, train_cli
+from .conftest import RL_TRAIN, algo_options, compose_cfg, train_cli
 
 SHORT = ["env=pendulum", "total_steps=800", "learning_starts=300", "eval.every=400", "eval.episodes=2",
          "log.every=100", "checkpoint.every=400", "log.progress=false"]
@@ -46,6 +46,9 @@ SWITCHES = {
 # make test-fast runs the cheapest case that catches the several-envs finding on AVX2 (acting without
 # threads.on_one_thread fails it at 3 threads there: checked 2026-12-17; 27 s against the SAC case's 85); make test all
 FAST = {"ddpg-envs3-norm-scale"}
+# every other registered algorithm with its defaults (make test)
+SWITCHES.update({f"{a}-defaults": [f"algo={a}"] for a in algo_options()
+                 if not any(f"algo={a}" in switches for switches in SWITCHES.values())})
 
 
 def losses(path: Path) -> list[dict[str, str]]:

@@ -19,7 +19,7 @@ import torch
 from rl_cli.checkpoint import FORMAT, load
 from rl_cli.rundir import LOCK_NAME, RunDirLock, cut_csv
 
-from .conftest import REPO, TINY, eval_cli, report_cli, train_cli
+from .conftest import REPO, TINY, compose_cfg, eval_cli, report_cli, train_cli
 
 rl_train, rl_eval, rl_report = train_cli, eval_cli, report_cli
 
@@ -499,15 +499,24 @@ def test_the_buffer_file_holds_only_the_filled_rows(tmp_path):
     assert sizes[2] < 5000 * per_row * 1.1 < buffer.nbytes() / 10  # never the whole preallocated storage
 
 
-def test_instantiate_guard_covers_nested_targets():
-    from omegaconf import OmegaConf
+def test_a_noise_is_named_never_given_as_code():
+    """Components are built by name (noise.kind): a class path, or a key the option does not have, is refused."""
+    from omegaconf import open_dict
 
-    from rl_cli.build import instantiate_safely
     from rl_cli.errors import ConfigError
+    from rl_cli.schema import upgrade_saved_config, validate
 
-    nested = OmegaConf.create({"_target_": "rl_cli.noise.GaussianNoise", "sigma": 0.1,
-                               "sigma_final": {"_target_": "os.system", "_args_": ["true"]}})
-    with pytest.raises(ConfigError, match=r"noise\.sigma_final\._target_='os\.system' is not allowed"):
-        instantiate_safely(nested, "noise", num_envs=1, act_dim=1, seed=0)
-    with pytest.raises(ConfigError, match=r"noise\._target_ is missing"):
-        instantiate_safely(OmegaConf.create({"sigma": 0.1}), "noise")
+    cfg = compose_cfg(["noise=gaussian"])
+    with open_dict(cfg.noise):
+        cfg.noise.kind = "os.system"
+    with pytest.raises(ConfigError, match=r"^noise\.kind='os\.system' is not allowed: must be one of gaussian, ou, "):
+        validate(cfg)
+    cfg = compose_cfg(["noise=gaussian"])
+    with open_dict(cfg.noise):
+        cfg.noise._args_ = ["true"]
+    with pytest.raises(ConfigError, match=r"^noise\._args_: noise=gaussian has no such key"):
+        validate(cfg)
+    # an old saved config's class path maps to its name; any other path stays a name no noise has
+    old = {"noise": {"_target_": "rl_cli.noise.OrnsteinUhlenbeckNoise", "sigma": 0.2}, "algo": {"name": "td3"}}
+    assert upgrade_saved_config(old)["noise"] == {"kind": "ou", "sigma": 0.2}
+    assert upgrade_saved_config({"noise": {"_target_": "os.system"}})["noise"] == {"kind": "os.system"}

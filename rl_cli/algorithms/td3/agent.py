@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from rl_cli.agents.base import Agent
+from rl_cli.algorithms.base import Agent
 from rl_cli.buffer import Batch
 from rl_cli.networks import Actor, CriticEnsemble
 from rl_cli.noise import ExplorationNoise, NoNoise

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from rl_cli.agents.base import Agent
+from rl_cli.algorithms.base import Agent
 from rl_cli.buffer import Batch
 from rl_cli.networks import CriticEnsemble, GaussianActor
 from rl_cli.normalizer import ObsNormalizer
