@@ -260,3 +260,14 @@ class CriticEnsemble(nn.Module):
                 x = F.layer_norm(x, x.shape[-1:]) * norm.weight[0].detach() + norm.bias[0].detach()
             x = self.act_fn(x)
         return in_fp32(torch.addmm, out.bias[0].detach(), x, out.weight[0].detach())
+
+
+class GaussianMode(nn.Module):
+    """A Gaussian policy's deterministic action tanh(mean) as a module of its own: what SAC evaluates and exports."""
+
+    def __init__(self, actor: GaussianActor):
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, obs: Tensor) -> Tensor:
+        return self.actor.deterministic(obs)

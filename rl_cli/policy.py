@@ -20,7 +20,6 @@ import torch
 from torch import Tensor, nn
 
 from rl_cli.algorithms.base import Agent
-from rl_cli.networks import GaussianActor
 
 
 def rescale_constants(space: gym.spaces.Box) -> tuple[np.ndarray, np.ndarray]:
@@ -47,16 +46,14 @@ class PolicyModule(nn.Module):
     def __init__(self, agent: Agent, action_space: gym.spaces.Box):
         super().__init__()
         self.obs_normalizer = agent.obs_normalizer
-        self.actor = agent.actor  # type: ignore[attr-defined]
-        self.stochastic = isinstance(self.actor, GaussianActor)  # SAC: its mode tanh(mean)
+        self.actor = agent.policy_network()  # TD3/DDPG mu(s), SAC tanh(mean)
         gradient, intercept = rescale_constants(action_space)
         self.register_buffer("gradient", torch.as_tensor(gradient, device=agent.device))
         self.register_buffer("intercept", torch.as_tensor(intercept, device=agent.device))
 
     def forward(self, obs: Tensor) -> Tensor:
         x = self.obs_normalizer(obs)
-        action = self.actor.deterministic(x) if self.stochastic else self.actor(x)
-        return (action - self.intercept) / self.gradient
+        return (self.actor(x) - self.intercept) / self.gradient
 
 
 @dataclass

@@ -284,3 +284,24 @@ def test_rl_export_in_a_real_process(runs, tmp_path):
     assert result.returncode == 0, result.stderr
     written = sorted(p.name for p in (run / "export").iterdir())
     assert written == ["best_step300.onnx", "best_step300.onnx.json"]
+
+
+@pytest.mark.parametrize("algo", algo_options())
+def test_the_policy_network_is_what_act_runs(algo):
+    """rl-eval, rl-export and load_policy run ``policy_network`` after the normaliser: the agent's own ``act``."""
+    import torch
+
+    from rl_cli.build import build_agent
+
+    from .conftest import compose_cfg
+
+    agent = build_agent(compose_cfg([f"algo={algo}", "algo.obs_norm=true", "network.hidden_sizes=[16,16]"]), 5, 2,
+                        torch.device("cpu"))
+    agent.obs_normalizer.update(torch.randn(64, 5) * 3 + 1)
+    obs = torch.randn(8, 5)
+    with torch.no_grad():
+        expected = agent.act(obs)
+        assert torch.equal(agent.policy_network()(agent.obs_normalizer(obs)), expected)
+    trained = {id(p) for net in agent.networks() for p in net.parameters()}
+    policy = [id(p) for p in agent.policy_network().parameters()]
+    assert policy and set(policy) <= trained  # the trained parameters themselves, not copies

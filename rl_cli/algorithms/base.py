@@ -34,6 +34,12 @@ class Agent(ABC):
         """The deterministic action for a batch of raw observations: what evaluation runs."""
 
     @abstractmethod
+    def policy_network(self) -> nn.Module:
+        """The deterministic policy on normalised observations, to [-1, 1]: ``act`` is it after the normaliser, and
+        rl-eval, rl-export and ``load_policy`` run it (an algorithm whose policy needs more than its actor, an
+        encoder say, returns a module that holds it). The agent's own modules, not copies."""
+
+    @abstractmethod
     def explore(self, obs: np.ndarray, step: int) -> np.ndarray:
         """Actions to collect with after the warm-up, float32 [num_envs, act_dim] in [-1, 1]."""
 

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from rl_cli.algorithms.base import Agent
 from rl_cli.buffer import Batch
-from rl_cli.networks import CriticEnsemble, GaussianActor
+from rl_cli.networks import CriticEnsemble, GaussianActor, GaussianMode
 from rl_cli.normalizer import ObsNormalizer
 from rl_cli.optim import FlatAdam, flatten_parameters, soft_update
 from rl_cli.precision import matmul_precision
@@ -81,6 +81,9 @@ class SACAgent(Agent):
     def act(self, obs: Tensor) -> Tensor:
         """tanh(mean): the deterministic action evaluation runs."""
         return self.actor.deterministic(self.obs_normalizer(obs))
+
+    def policy_network(self) -> nn.Module:
+        return GaussianMode(self.actor)
 
     @torch.inference_mode()
     def explore(self, obs: np.ndarray, step: int) -> np.ndarray:

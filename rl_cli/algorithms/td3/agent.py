@@ -69,6 +69,9 @@ class TD3Agent(Agent):
         """Deterministic action mu(s) in [-1, 1] for a batch of raw observations."""
         return self.actor(self.obs_normalizer(obs))
 
+    def policy_network(self) -> nn.Module:
+        return self.actor
+
     def explore(self, obs: np.ndarray, step: int) -> np.ndarray:
         """mu(s) + noise, clipped to [-1, 1]."""
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
