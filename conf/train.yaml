@@ -4,6 +4,7 @@ defaults:
   - train_schema
   - noise: gaussian     # before algo: an algorithm that explores by itself (sac) selects noise=none
   - algo: td3
+  - replay: uniform     # prioritized: rows drawn by the priorities an algorithm hands back (td7's LAP)
   - network: mlp
   - env: hopper
   - logger: tensorboard  # trackers beside TensorBoard: logger=wandb | mlflow | many | [wandb,mlflow]

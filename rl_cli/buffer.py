@@ -37,6 +37,15 @@ class Batch(NamedTuple):
     next_obs: Tensor
     terminated: Tensor
     discount: Tensor | None = None
+    index: Tensor | None = None  # the sampled rows: where a prioritized buffer puts the update's new priorities
+
+
+class Priorities(NamedTuple):
+    """What an update may hand back to a prioritized buffer through the loop: its batch rows' new priorities, and
+    whether rows written from now on enter at the largest priority held now (TD7 resets it with each target copy)."""
+
+    values: Tensor
+    reset_max: bool = False
 
 
 class ReplayBuffer:
@@ -132,10 +141,13 @@ class ReplayBuffer:
         """The transitions starting at sampleable rows ``idx``: one-step, or n-step windows when n_step > 1."""
         if self.n_step == 1:
             return Batch(self.obs[idx], self.act[idx], self.rew[idx], self.obs[self.next_row[idx]],
-                         self.terminated[idx].float())
+                         self.terminated[idx].float(), index=idx)
         last, rew, steps = self.n_step_window(idx)
         return Batch(self.obs[idx], self.act[idx], rew, self.obs[self.next_row[last]],
-                     self.terminated[last].float(), self.gamma_powers[steps])
+                     self.terminated[last].float(), self.gamma_powers[steps], index=idx)
+
+    def set_priorities(self, batch: Batch, priorities: Priorities | None) -> None:
+        """An update's new priorities for its batch's rows: uniform replay has none to keep."""
 
     def n_step_window(self, idx: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """For each start row: the window's last transition row, sum_{k<m} gamma^k r_{t+k} and m (1 <= m <= n).
@@ -179,3 +191,68 @@ class ReplayBuffer:
         self.pending = state["pending"].numpy().astype(np.int64)
         self.pos, self.size, self.transitions = int(state["pos"]), int(state["size"]), int(state["transitions"])
         load_generator(self.generator, state["generator"])
+
+
+class PrioritizedReplayBuffer(ReplayBuffer):
+    """LAP (Fujimoto et al. 2020, as TD7 uses it): rows drawn with probability proportional to their priority.
+
+    The algorithm computes the priorities (TD7: max_i |Q_i - y| clamped below at its min_priority, to the power
+    alpha) and each update hands them back through the loop (``set_priorities``); a row enters at the largest
+    priority set since the last reset (``Priorities.reset_max``). Rows that are not sampleable (no successor yet,
+    observation-only, overwritten) have priority 0, so they are never drawn.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, num_envs: int = 1,
+                 device: str | torch.device = "cpu", seed: int = 0, n_step: int = 1, gamma: float = 0.99):
+        super().__init__(capacity, obs_dim, act_dim, num_envs, device, seed, n_step, gamma)
+        self.priority = torch.zeros(capacity, dtype=torch.float32, device=self.device)
+        self.max_priority = 1.0
+
+    @staticmethod
+    def estimate_bytes(capacity: int, obs_dim: int, act_dim: int) -> int:
+        return ReplayBuffer.estimate_bytes(capacity, obs_dim, act_dim) + 4 * capacity
+
+    def nbytes(self) -> int:
+        return super().nbytes() + self.priority.element_size() * self.priority.nelement()
+
+    def _claim(self, n: int) -> Tensor:
+        rows = super()._claim(n)
+        self.priority[rows] = 0.0
+        return rows
+
+    def _link(self, rows: np.ndarray, successors: np.ndarray) -> None:
+        super()._link(rows, successors)
+        self.priority[torch.as_tensor(rows, device=self.device)] = self.max_priority
+
+    def sample(self, batch_size: int) -> Batch:
+        """Rows with probability priority / sum(priorities), with replacement, from the buffer's generator."""
+        if self.transitions == 0:
+            raise RuntimeError("replay buffer holds no complete transition yet")
+        cumulative = torch.cumsum(self.priority[: self.size].double(), 0)
+        # in (0, total]: the first row whose running sum reaches it has a priority above 0
+        draw = (1.0 - torch.rand(batch_size, generator=self.generator, device=self.device, dtype=torch.float64))
+        idx = torch.searchsorted(cumulative, draw * cumulative[-1]).clamp_(max=self.size - 1)
+        return self.batch(idx)
+
+    def set_priorities(self, batch: Batch, priorities: Priorities | None) -> None:
+        if priorities is None:
+            return
+        new = priorities.values.detach().float()
+        self.priority[batch.index] = new
+        self.max_priority = max(float(new.max()), self.max_priority)
+        if priorities.reset_max:  # the largest priority of the rows held now is the one new rows enter at
+            self.max_priority = float(self.priority[: self.size].max())
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "priority": self.priority[: self.size].clone(),
+                "max_priority": self.max_priority}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.priority.zero_()
+        self.priority[: int(state["size"])].copy_(state["priority"])
+        self.max_priority = float(state["max_priority"])
+
+
+# replay.kind -> its buffer class (rl_cli/schema.py holds the same names' schemas)
+REPLAYS: dict[str, type[ReplayBuffer]] = {"uniform": ReplayBuffer, "prioritized": PrioritizedReplayBuffer}

@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from rl_cli.algorithms import agent_name, algorithm, algorithms
 from rl_cli.algorithms.base import Agent
-from rl_cli.buffer import ReplayBuffer
+from rl_cli.buffer import REPLAYS, ReplayBuffer
 from rl_cli.checkpoint import Checkpointer, Resumable
 from rl_cli.envs import make_env, make_render_env, make_vector_env, probe_env
 from rl_cli.errors import CheckpointError, ConfigError
@@ -143,9 +143,9 @@ def check_n_step_fits(n_step: int, env: gym.Env) -> None:
                           f"{env.spec.id}'s episodes (a window ends with its episode)")
 
 
-def check_buffer_fits(capacity: int, obs_dim: int, act_dim: int) -> None:
+def check_buffer_fits(replay: type[ReplayBuffer], capacity: int, obs_dim: int, act_dim: int) -> None:
     """Refuse a replay buffer larger than the free memory before allocating it (the OOM killer gives no line)."""
-    needed, free = ReplayBuffer.estimate_bytes(capacity, obs_dim, act_dim), available_memory()
+    needed, free = replay.estimate_bytes(capacity, obs_dim, act_dim), available_memory()
     if free is not None and needed > free:
         raise ConfigError(f"algo.buffer_size={capacity} needs {needed / 2**30:.1f} GiB for {obs_dim}-dim "
                           f"observations, more than the {free / 2**30:.1f} GiB free: lower algo.buffer_size")
@@ -206,8 +206,9 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
         load_agent_state(agent, resume.state["agent"], resume.path)
         if (note := device_change_note(resume.state["agent"]["generator"], device)) is not None:
             print(note, file=sys.stderr)
-    check_buffer_fits(cfg.algo.buffer_size, obs_dim, act_dim)
-    buffer = ReplayBuffer(cfg.algo.buffer_size, obs_dim, act_dim, env_cfg.num_envs, device, seed=cfg.seed + 2,
+    replay = REPLAYS[cfg.replay.kind]
+    check_buffer_fits(replay, cfg.algo.buffer_size, obs_dim, act_dim)
+    buffer = replay(cfg.algo.buffer_size, obs_dim, act_dim, env_cfg.num_envs, device, seed=cfg.seed + 2,
                           n_step=cfg.algo.get("n_step", 1), gamma=cfg.algo.gamma)
     components = Components(
         envs=envs, eval_env=eval_env, agent=agent, buffer=buffer,

@@ -28,7 +28,7 @@ from rl_cli.video import gif_bytes
 TRAIN_HEAD = ("step", "updates", "episodes", "episode_return", "episode_length")
 TRAIN_TAIL = ("threads", "sps", "time_s")
 # Config sections shown as columns in TensorBoard's HParams tab
-HPARAM_SECTIONS = ("algo", "noise", "network", "env", "seed", "total_steps", "learning_starts",
+HPARAM_SECTIONS = ("algo", "noise", "replay", "network", "env", "seed", "total_steps", "learning_starts",
                    "update_schedule")
 EVAL_FIELDS = ("step", "episodes", "return_mean", "return_std", "return_min", "return_max", "length_mean")
 

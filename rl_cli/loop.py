@@ -230,7 +230,9 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
             state.update_credit += s.utd * num_envs
         if not s.updates_at_episode_end or ended.any():
             while state.update_credit >= 1.0:
-                state.averager.add(c.agent.update(c.buffer.sample(s.batch_size)))
+                batch = c.buffer.sample(s.batch_size)
+                state.averager.add(c.agent.update(batch))
+                c.buffer.set_priorities(batch, c.agent.priorities())
                 state.update_credit -= 1.0
 
         if crossed(previous, state.step, s.log_every):

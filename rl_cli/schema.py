@@ -98,6 +98,20 @@ NOISE_ALIASES = {"rl_cli.noise.GaussianNoise": "gaussian", "rl_cli.noise.Ornstei
 
 
 @dataclass
+class UniformReplayConfig:
+    kind: str = "uniform"
+
+
+@dataclass
+class PrioritizedReplayConfig:
+    kind: str = "prioritized"
+
+
+# replay.kind -> its schema (the builder maps the same names to rl_cli/buffer.py's classes)
+REPLAY_SCHEMAS = {"uniform": UniformReplayConfig, "prioritized": PrioritizedReplayConfig}
+
+
+@dataclass
 class EvalConfig:
     every: int = 5000
     episodes: int = 10
@@ -157,6 +171,7 @@ WANDB_MODES = ("online", "offline", "disabled")
 class TrainConfig:
     algo: Any = MISSING  # typed by the chosen algorithm's schema (rl_cli/algorithms/<agent>/)
     noise: Any = MISSING
+    replay: Any = MISSING  # typed by the chosen option's schema (REPLAY_SCHEMAS)
     network: NetworkConfig = MISSING
     env: EnvConfig = MISSING
     seed: int = 0
@@ -259,6 +274,8 @@ def register_schemas() -> None:
         cs.store(group="schema/algo", name=spec.agent, node=spec.config)
     for kind, node in NOISE_SCHEMAS.items():
         cs.store(group="schema/noise", name=kind, node=node)
+    for kind, node in REPLAY_SCHEMAS.items():
+        cs.store(group="schema/replay", name=kind, node=node)
 
 
 # Above this many torch threads MKL's strict mode stopped giving threads=1's numbers: from 22 threads on a 2-core
@@ -285,10 +302,10 @@ def _check_positive(cfg: DictConfig, key: str) -> None:
     require(value is not None and value > 0, key, "> 0", value)
 
 
-_DEFAULT_OPTION = {"algo": "td3", "noise": "gaussian", "network": "mlp", "env": "hopper"}
+_DEFAULT_OPTION = {"algo": "td3", "noise": "gaussian", "replay": "uniform", "network": "mlp", "env": "hopper"}
 # numpy's legacy global seed (np.random.seed) takes 0 .. 2**32 - 1; gymnasium's seeds must be >= 0.
 SEED_MAX = 2**32 - 1
-REQUIRED_GROUPS = ("algo", "noise", "network", "env")
+REQUIRED_GROUPS = ("algo", "noise", "replay", "network", "env")
 
 
 def _float_leaves(node: Any, prefix: str = "") -> list[tuple[str, float]]:
@@ -335,6 +352,11 @@ def validate(cfg: DictConfig) -> None:
     agent = str(algo.get("agent", ""))
     require(agent in algorithms(), "algo.agent", f"one of rl_cli's algorithms: {', '.join(algorithms())}", agent)
     algorithm(agent).check(cfg)
+    replay = cfg.replay.get("kind")
+    require(replay in REPLAY_SCHEMAS, "replay.kind", f"one of {', '.join(REPLAY_SCHEMAS)}", replay)
+    if replay == "prioritized" and not algorithm(agent).sets_priorities:
+        raise ConfigError(f"replay=prioritized: {algo.name} sets no priorities, so every row would stay at the "
+                          "first one: use replay=uniform with it")
     require(cfg.learning_starts >= 0, "learning_starts", ">= 0", cfg.learning_starts)
     require(cfg.learning_starts >= algo.batch_size, "learning_starts",
              f">= algo.batch_size ({algo.batch_size}) so the first batch is full", cfg.learning_starts)
@@ -380,7 +402,7 @@ def upgrade_saved_config(config: dict[str, Any]) -> dict[str, Any]:
     """A saved config as today's code reads it. Older ones named the agent and the noise by their class paths
     (algo._target_, none before SAC: TD3; noise._target_), had no n-step returns (one-step targets) and updated
     after every step."""
-    upgraded = {"update_schedule": "step", **config}
+    upgraded = {"update_schedule": "step", "replay": {"kind": "uniform"}, **config}
     algo = config.get("algo")
     if isinstance(algo, dict):
         algo = dict(algo)
@@ -402,7 +424,7 @@ def upgrade_composed(cfg: DictConfig) -> DictConfig:
     upgraded = upgrade_saved_config(plain)
     if upgraded != plain:
         with open_dict(cfg):
-            for key in ("update_schedule", "algo", "noise"):
+            for key in ("update_schedule", "replay", "algo", "noise"):
                 if key in upgraded:
                     cfg[key] = upgraded[key]
     return cfg
@@ -410,7 +432,7 @@ def upgrade_composed(cfg: DictConfig) -> DictConfig:
 
 # Keys that must match between a checkpoint and the run that resumes it; the rest (total_steps, eval, log,
 # checkpoint, device, threads, precision, compile, resume) may change.
-RESUME_MUST_MATCH = ("seed", "algo", "network", "env", "noise", "learning_starts", "update_schedule")
+RESUME_MUST_MATCH = ("seed", "algo", "network", "env", "noise", "replay", "learning_starts", "update_schedule")
 
 
 def flatten(prefix: str, value: Any) -> dict[str, Any]:

@@ -69,6 +69,9 @@ CASES = [
     (["threads=1000"], "threads=1000 is not allowed: must be an integer in [1, "),
     (["threads=0"], "threads=0 is not allowed"),
     (["update_schedule=epoch"], "update_schedule"),
+    (["replay=prioritized"], "replay=prioritized: td3 sets no priorities"),
+    (["algo=sac", "replay=prioritized"], "replay=prioritized: sac sets no priorities"),
+    (["replay=lap"], "replay/lap"),
     (["update_schedule=episode", "env.num_envs=2"], "must be 1 with update_schedule=episode"),
 ]
 

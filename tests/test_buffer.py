@@ -169,3 +169,66 @@ def test_training_stores_the_true_final_observation_of_a_truncated_episode(tmp_p
         else:
             row = nxt
     assert truncations == 4
+
+
+# ------------------------------------------------------------------ prioritized replay (replay=prioritized, LAP)
+
+
+def prioritized(capacity: int = 64, steps: int = 30, seed: int = 0):
+    from rl_cli.buffer import PrioritizedReplayBuffer
+
+    buffer = PrioritizedReplayBuffer(capacity, OBS, 2, num_envs=1, seed=seed)
+    truth = fill(buffer, steps, {0: 7})
+    return buffer, truth
+
+
+def test_prioritized_draws_rows_in_proportion_to_their_priorities():
+    from rl_cli.buffer import Priorities
+
+    buffer, truth = prioritized()
+    rows = torch.nonzero(buffer.sampleable).flatten()
+    weights = torch.arange(1, rows.numel() + 1, dtype=torch.float32)  # row k: priority k + 1
+    first = buffer.sample(1)
+    buffer.set_priorities(first._replace(index=rows), Priorities(weights))
+    counts = torch.zeros(buffer.capacity)
+    for _ in range(200):
+        batch = buffer.sample(500)
+        check_batch(batch, truth)  # what a row holds still comes with it
+        counts += torch.bincount(batch.index, minlength=buffer.capacity).float()
+    assert counts[~buffer.sampleable].sum() == 0  # observation-only rows and the newest row: never drawn
+    expected = weights / weights.sum() * counts.sum()
+    observed = counts[rows]
+    chi2 = float(((observed - expected) ** 2 / expected).sum())
+    assert chi2 < 2 * rows.numel(), chi2  # about rows.numel() when the draws follow the priorities
+    # and a flat draw would not pass: the most likely row is drawn about 26 times as often as the least
+    assert observed[-1] > 10 * observed[0]
+
+
+def test_prioritized_new_rows_enter_at_the_largest_priority_and_reset_lowers_it():
+    from rl_cli.buffer import Priorities
+
+    buffer, _ = prioritized(steps=10)
+    assert buffer.max_priority == 1.0 and set(buffer.priority[buffer.sampleable].tolist()) == {1.0}
+    batch = buffer.sample(4)
+    buffer.set_priorities(batch, Priorities(torch.full((4,), 5.0)))
+    fill(buffer, 3, {0: 100})  # three more steps: the rows that get a successor enter at 5
+    assert buffer.max_priority == 5.0 and buffer.priority[buffer.sampleable].max() == 5.0
+    buffer.set_priorities(buffer.sample(64)._replace(index=torch.nonzero(buffer.sampleable).flatten()),
+                          Priorities(torch.full((int(buffer.sampleable.sum()),), 0.5), reset_max=True))
+    assert buffer.max_priority == 0.5  # the largest held now, not the 5 seen before
+
+
+def test_prioritized_state_dict_continues_the_same_draws_and_uniform_keeps_no_priorities():
+    from rl_cli.buffer import Priorities, PrioritizedReplayBuffer
+
+    buffer, _ = prioritized(steps=40, seed=3)
+    batch = buffer.sample(16)
+    buffer.set_priorities(batch, Priorities(torch.rand(16, generator=torch.Generator().manual_seed(0)) * 4))
+    copy = PrioritizedReplayBuffer(64, OBS, 2, num_envs=1, seed=99)
+    copy.load_state_dict(buffer.state_dict())
+    assert torch.equal(copy.sample(32).index, buffer.sample(32).index)
+    uniform = ReplayBuffer(64, OBS, 2, seed=0)
+    fill(uniform, 20, {0: 7})
+    before = uniform.state_dict()
+    uniform.set_priorities(uniform.sample(4), Priorities(torch.ones(4)))
+    assert all(torch.equal(before[k], v) for k, v in uniform.state_dict().items() if isinstance(v, torch.Tensor))

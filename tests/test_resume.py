@@ -194,8 +194,9 @@ def test_an_older_runs_saved_config_runs_again_as_it_did(tmp_path):
     assert train_cli(*TINY, f"hydra.run.dir={run}").returncode == 0
     saved = run / ".hydra" / "config.yaml"
     old = (saved.read_text().replace("agent: td3", "_target_: rl_cli.agents.td3.TD3Agent")
-           .replace("kind: gaussian", "_target_: rl_cli.noise.GaussianNoise").replace("update_schedule: step\n", ""))
-    assert "rl_cli.agents.td3.TD3Agent" in old and "update_schedule" not in old
+           .replace("kind: gaussian", "_target_: rl_cli.noise.GaussianNoise").replace("update_schedule: step\n", "")
+           .replace("replay:\n  kind: uniform\n", ""))
+    assert "rl_cli.agents.td3.TD3Agent" in old and "update_schedule" not in old and "\nreplay:" not in old
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "config.yaml").write_text(old)
     again = train_cli("--config-path", str(tmp_path / "old"), "--config-name", "config",

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from rl_cli.buffer import Batch
+from rl_cli.buffer import Batch, Priorities
 from rl_cli.normalizer import ObsNormalizer
 
 
@@ -54,6 +54,11 @@ class Agent(ABC):
     @abstractmethod
     def update(self, batch: Batch) -> dict[str, Tensor]:
         """One gradient update; detached metric tensors, never read back from the device here."""
+
+    def priorities(self) -> Priorities | None:
+        """The last update's new replay priorities for its batch (replay=prioritized), or None: the loop hands them
+        to the buffer, knowing nothing of how they were computed."""
+        return None
 
     @abstractmethod
     def networks(self) -> list[nn.Module]:

@@ -44,3 +44,4 @@ class AlgorithmSpec:
     check: Callable[[DictConfig], None]  # its own range checks; validate() has run the shared ones
     build: Callable[..., Any]  # (cfg, obs_dim, act_dim, device, noise) -> Agent
     aliases: tuple[str, ...] = ()  # how older saved configs named it (their algo._target_ class path)
+    sets_priorities: bool = False  # its updates hand priorities back (Agent.priorities): replay=prioritized works

@@ -1,0 +1,4 @@
+# Every stored transition equally likely (rl_cli/buffer.py ReplayBuffer; each observation stored once).
+defaults:
+  - /schema/replay/uniform@_here_
+  - _self_
