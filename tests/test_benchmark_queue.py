@@ -237,3 +237,25 @@ def test_a_local_run_that_differs_from_its_record_never_replaces_it(bench, capsy
     assert run.collect_local([cell]) == []
     assert cell.record.read_text() == recorded
     assert "differs from its record" in capsys.readouterr().err
+
+
+def test_like_for_like_puts_paper_preset_and_defaults_in_one_row_and_aggregates_only_complete_tasks(bench):
+    envs = {"HalfCheetah-v5": "halfcheetah", "Hopper-v5": "hopper", "Walker2d-v5": "walker2d", "Ant-v5": "ant"}
+    for env_id in envs:
+        for seed in (0, 1, 2):
+            name = f"td3_{env_id}_seed{seed}.csv"
+            shutil.copyfile(REPO / "benchmarks" / "mujoco" / "results" / "runs" / name, run.RECORDS / name)
+    queue = [run.Cell("td3", "td3", env, seed, (), 40) for env in envs.values() for seed in (0, 1, 2)]
+    queue.append(run.Cell("td3-fujimoto", "td3", "hopper", 0, ("experiment=td3_fujimoto",), 40))
+    runs = run.recorded_runs(queue)
+    text = run.like_for_like(runs, queue)
+    hopper = next(line for line in text.splitlines() if line.startswith("| Hopper-v5"))
+    cells_of_row = [c.strip() for c in hopper.strip("|").split("|")]
+    assert cells_of_row[1:5] == ["659 ± 793", "2410 ± 949", "-", "-"]  # the paper's mean ± sd; no preset run yet
+    finals = sorted(r.final_return for r in runs if r.env_id == "Hopper-v5")
+    assert cells_of_row[6].startswith(f"{sum(finals) / 3:.0f} [") and cells_of_row[6].endswith("(n=3)")
+    # IQM over the 12 default runs of return / paper's 300k: the mean of the middle six, computed here by hand
+    scores = sorted(r.final_return / run.PAPER_TD3_300K[r.env_id] for r in runs)
+    iqm_line = next(line for line in text.splitlines() if line.startswith("| IQM"))
+    assert f"| {sum(scores[3:9]) / 6:.2f} [" in iqm_line and "- (0 of 4 tasks at 3 seeds)" in iqm_line
+    assert 'typical" TD3 figures, with no step budget: HalfCheetah ~10,000' in text

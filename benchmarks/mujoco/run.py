@@ -50,9 +50,14 @@ CHECKPOINT_EVERY = 10_000
 LEDGER_FIELDS = ("record", "name", "algo", "env_id", "seed", "steps", "final_return", "commits", "host", "cpus",
                  "python", "started", "finished", "wall_s", "running_s", "median_sps", "command")
 
-# Seed-mean returns the README's table sits beside. TD3 paper: v1 tasks, 10 seeds (Fujimoto et al. 2018).
-PAPER_TD3_300K = {"HalfCheetah-v5": 7697, "Hopper-v5": 2410, "Walker2d-v5": 3335, "Ant-v5": 1953}
-PAPER_TD3_100K = {"HalfCheetah-v5": 5513, "Hopper-v5": 660}
+# The TD3 paper (Fujimoto et al. 2018): mean and sd over its 10 seeds on the v1 tasks, read from the authors' own
+# learning curves (sfujim/TD3 at bc98e62, learning_curves/<task>/TD3_<task>-v1_<seed>.npy, an evaluation every 5k steps)
+PAPER_TD3 = {100_000: {"HalfCheetah-v5": (5514, 584), "Hopper-v5": (659, 793), "Walker2d-v5": (770, 618),
+                       "Ant-v5": (586, 195)},
+             300_000: {"HalfCheetah-v5": (7697, 767), "Hopper-v5": (2410, 949), "Walker2d-v5": (3335, 1009),
+                       "Ant-v5": (1953, 1069)}}
+PAPER_TD3_300K = {env: mean for env, (mean, _) in PAPER_TD3[300_000].items()}
+PAPER_TD3_100K = {env: mean for env, (mean, _) in PAPER_TD3[100_000].items()}
 # SAC on the v4 tasks, 10 seeds, at 300k: the SAC baseline SimbaV2's authors publish
 PUBLISHED_SAC_300K = {"HalfCheetah-v5": 8593, "Hopper-v5": 2160, "Walker2d-v5": 2470, "Ant-v5": 3532,
                       "Humanoid-v5": 3015}
@@ -60,6 +65,28 @@ PUBLISHED_SAC_300K = {"HalfCheetah-v5": 8593, "Hopper-v5": 2160, "Walker2d-v5": 
 ARTICLE_TYPICAL = {"HalfCheetah-v5": (8000, 10000, 11000), "Ant-v5": (1000, 4500, 5500),
                    "Walker2d-v5": (2000, 4500, 5000), "Humanoid-v5": (500, 5000, 6000)}
 ALGO_COLUMNS = ("ddpg", "td3", "sac")
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One algorithm's like-for-like rows: its paper's figures, the cells of the preset that reproduces the paper
+    and those of the defaults (the seed article's table)."""
+
+    algo: str
+    preset: str  # the cell name of its preset's runs (queue.csv)
+    preset_option: str  # experiment=<this>
+    paper: str  # what the paper column holds
+    figures: dict[int, dict[str, tuple[float, float | None]]]  # step -> task -> (mean, sd or None)
+    note: str = ""
+
+
+COMPARISONS = (
+    Comparison("td3", "td3-fujimoto", "td3_fujimoto", "TD3 paper (v1 tasks, 10 seeds, mean ± sd)", PAPER_TD3),
+    Comparison("sac", "sac-paper", "sac_haarnoja", "published SAC (v4 tasks, 10 seeds)",
+               {300_000: {env: (mean, None) for env, mean in PUBLISHED_SAC_300K.items()}},
+               "Ant: the preset's cells use v4's observation (no contact forces), as the published runs did."),
+    Comparison("ddpg", "ddpg-fujimoto", "ddpg_fujimoto", "TD3 paper's DDPG (no curve published)", {}),
+)
 TABLE_START, TABLE_END = "<!-- mujoco-table:start -->", "<!-- mujoco-table:end -->"
 
 
@@ -558,6 +585,79 @@ def tables(runs: list, cells: list[Cell]) -> tuple[str, str]:
     return matrix, "\n".join(lines) + "\n"
 
 
+def at_step(runs: list, step: int) -> list[float]:
+    """Each run's evaluation return at ``step`` (runs without one are left out)."""
+    values = []
+    for run in runs:
+        by_step = dict(zip(run.eval_steps, run.eval_returns, strict=True))
+        if step in by_step:
+            values.append(by_step[step])
+    return values
+
+
+def like_for_like(runs: list, cells: list[Cell]) -> str:
+    """Per algorithm, one row per task: its paper's figure, its preset's cells and the defaults' cells, at 100k
+    and 300k; then the IQM over tasks of returns divided by the paper's 300k figure (rl-report --normalize's
+    statistic), and the seed article's "typical" figures apart, since they have no step budget."""
+    sys.path.insert(0, str(REPO))
+    from rl_cli import aggregate
+    from rl_cli.report import bootstrap_ci
+
+    by_cell: dict[tuple[str, str], list] = {}
+    for run in runs:
+        by_cell.setdefault((run.env_id, str(run.path.name).split("_")[0]), []).append(run)
+
+    def cell_text(values: list[float]) -> str:
+        return fmt_cell(values, *bootstrap_ci(values, 0.95, 2000)) if values else "-"
+
+    def paper_text(figure: tuple[float, float | None] | None) -> str:
+        if figure is None:
+            return "-"
+        mean, sd = figure
+        return f"{mean:.0f}" if sd is None else f"{mean:.0f} ± {sd:.0f}"
+
+    envs = list(dict.fromkeys(c.env_id for c in cells))
+    out = []
+    for comp in COMPARISONS:
+        names = (comp.preset, comp.algo)
+        tasks = [env for env in envs
+                 if any(by_cell.get((env, n)) for n in names) or env in comp.figures.get(STEPS, {})]
+        if not tasks:
+            continue
+        out += [f"**{comp.algo.upper()}**: {comp.paper}; preset `experiment={comp.preset_option}`; defaults: the "
+                "seed article's table. rl_cli cells: mean [95% bootstrap interval] (n seeds), v5 tasks."
+                + (f" {comp.note}" if comp.note else ""), "",
+                "| task | paper 100k | paper 300k | preset 100k | preset 300k | defaults 100k | defaults 300k |",
+                "|---|---|---|---|---|---|---|"]
+        for env in tasks:
+            row = [paper_text(comp.figures.get(step, {}).get(env)) for step in (100_000, STEPS)]
+            for name in names:
+                group = by_cell.get((env, name), [])
+                row += [cell_text(at_step(group, 100_000)), cell_text([r.final_return for r in group
+                                                                       if r.last_step == STEPS])]
+            out.append(f"| {env} | " + " | ".join(row) + " |")
+        reference = comp.figures.get(STEPS, {})
+        if reference:
+            scores = []
+            for name in names:
+                variant = {env: aggregate.normalise([r.final_return for r in by_cell.get((env, name), [])
+                                                     if r.last_step == STEPS], (0.0, reference[env][0]))
+                           for env in reference}
+                complete = all(len(v) >= 3 for v in variant.values())
+                if complete:
+                    low, high = aggregate.stratified_iqm_ci(variant)
+                    scores.append(f"{aggregate.pooled_iqm(variant):.2f} [{low:.2f}, {high:.2f}]")
+                else:
+                    ready = sum(len(v) >= 3 for v in variant.values())
+                    scores.append(f"- ({ready} of {len(variant)} tasks at 3 seeds)")
+            out.append(f"| IQM of return / paper's 300k ({len(reference)} tasks) | | 1.00 | | {scores[0]} | | "
+                       f"{scores[1]} |")
+        column = ALGO_COLUMNS.index(comp.algo)
+        typical = ", ".join(f"{env.split('-')[0]} ~{figures[column]:,}" for env, figures in ARTICLE_TYPICAL.items())
+        out += ["", f"The seed article's \"typical\" {comp.algo.upper()} figures, with no step budget: {typical}.", ""]
+    return "\n".join(out)
+
+
 def put_in_readme(path: Path, table: str) -> None:
     text = path.read_text()
     if TABLE_START in text and TABLE_END in text:
@@ -577,10 +677,11 @@ def collect() -> None:
 
     write_report(runs, RESULTS)
     matrix, detail = tables(runs, cells)
-    (RESULTS / "table.md").write_text(f"{matrix}\n{detail}")
-    put_in_readme(REPO / "README.md", matrix)
-    put_in_readme(HERE / "README.md", f"{matrix}\n{detail}")
-    print(f"{matrix}\n{detail}")
+    comparable = like_for_like(runs, cells)
+    (RESULTS / "table.md").write_text(f"{comparable}\n{matrix}\n{detail}")
+    put_in_readme(REPO / "README.md", comparable)
+    put_in_readme(HERE / "README.md", f"{comparable}\n{matrix}\n{detail}")
+    print(f"{comparable}\n{matrix}\n{detail}")
 
 
 def status() -> None:
