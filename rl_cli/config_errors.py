@@ -89,3 +89,16 @@ def format_config_error(exc: BaseException) -> str:
             allowed = _allowed_keys(e)  # a typed schema: '+key=' would be refused too, so no hint then
             return f"{key}: {first}{allowed or _hydra_hint(chain)}"
     return _composition_message(str(chain[0]))
+
+
+def yaml_error_line(exc: BaseException) -> str | None:
+    """A YAML file that does not parse (a --config-path config, a config group option): its file, line and column."""
+    import yaml
+
+    for error in _chain(exc):
+        if isinstance(error, yaml.MarkedYAMLError):
+            mark = error.problem_mark or error.context_mark
+            where = f"{mark.name}:{mark.line + 1}:{mark.column + 1}" if mark is not None else "a YAML file"
+            what = " ".join(part for part in (error.context, error.problem) if part)
+            return f"error: {where}: not valid YAML ({what})"
+    return None

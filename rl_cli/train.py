@@ -20,7 +20,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from rl_cli import callbacks, signals
-from rl_cli.config_errors import format_config_error, is_config_error
+from rl_cli.config_errors import format_config_error, is_config_error, yaml_error_line
 from rl_cli.errors import CheckpointError, Diverged, RunDirError, RunDirRefused, WriteError
 from rl_cli.launchers import threads_for_job
 from rl_cli.paths import CONF_DIR
@@ -181,6 +181,19 @@ def _unwritable_run_dir(exc: BaseException) -> str | None:
     return None
 
 
+# Set once Hydra has made the run directory and called the task: an OSError before that is the directory's own
+_task_started = False
+
+
+def _run_dir_not_made(exc: BaseException) -> str | None:
+    """Hydra could not create the run directory (under a regular file, on a read-only mount, a name too long): like
+    any run-directory problem, exit 2 with the line naming it."""
+    if _task_started or not isinstance(exc, OSError) or exc.filename is None:
+        return None
+    key = "hydra.sweep.dir" if _in_multirun() or {"-m", "--multirun"} & set(sys.argv[1:]) else "hydra.run.dir"
+    return f"error: {key}={exc.filename}: cannot create it ({exc.strerror or exc})"
+
+
 def _os_error_line(exc: OSError) -> str:
     where = f"{exc.filename}: " if exc.filename else ""
     return f"cannot write or read {where}{exc.strerror or exc}"
@@ -200,6 +213,10 @@ def failure(exc: BaseException) -> tuple[int, str]:
         return 3, f"error: {exc}"
     if isinstance(exc, CheckpointError | RunDirError) or is_config_error(exc):
         return 2, f"error: {format_config_error(exc)}"
+    if (line := yaml_error_line(exc)) is not None:
+        return 2, line
+    if (line := _run_dir_not_made(exc)) is not None:
+        return 2, line
     if isinstance(exc, WriteError):
         return 1, f"error: {exc}"
     if isinstance(exc, OSError):
@@ -297,6 +314,8 @@ def _remove_unused_run_dir() -> None:
 
 @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="train")
 def hydra_main(cfg: DictConfig) -> float | FailedJob:
+    global _task_started
+    _task_started = True
     if not _in_multirun():
         try:
             return train(cfg)

@@ -118,3 +118,24 @@ def test_bad_input_in_a_real_process(index, tmp_path):
 def test_full_error_shows_the_traceback(tmp_path):
     result = run_cli([*TINY, "algo.tau=2", f"hydra.run.dir={tmp_path}"], cwd=tmp_path, env={"HYDRA_FULL_ERROR": "1"})
     assert result.returncode != 0 and "Traceback" in result.stderr
+
+
+def test_a_config_file_that_is_not_yaml_names_its_file_and_line(tmp_path):
+    (tmp_path / "mine.yaml").write_text("defaults:\n  - train\nseed: [1\n")
+    result = run_cli(["--config-path", str(tmp_path), "--config-name", "mine"], cwd=tmp_path)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        f"error: {tmp_path / 'mine.yaml'}:4:1: not valid YAML (while parsing a flow sequence expected ',' or ']', "
+        "but got '<stream end>')"]
+
+
+@pytest.mark.parametrize("where", ["under_a_file", "name_too_long"])
+def test_a_run_directory_that_cannot_be_made_exits_2_naming_it(where, tmp_path):
+    """Like an existing run directory that cannot be written, one Hydra cannot create is a run-directory problem."""
+    (tmp_path / "a_file").write_text("")
+    run_dir = tmp_path / "a_file" / "run" if where == "under_a_file" else tmp_path / ("x" * 300)
+    result = run_cli([*TINY, f"hydra.run.dir={run_dir}"], cwd=tmp_path)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: hydra.run.dir={run_dir}: cannot create it ("), lines
+    assert "Traceback" not in result.stderr
