@@ -23,6 +23,26 @@ def first_signal() -> int | None:
     return _first
 
 
+# A SIGTERM or SIGINT that came while the command's modules were still importing (rl_cli/launch.py)
+_early: int | None = None
+
+
+def catch_early() -> None:
+    """Until the command installs its own handling, a SIGTERM or SIGINT is only noted (no traceback from inside an
+    import); ``early_signal`` says which came."""
+    def note(signum: int, frame: FrameType | None) -> None:
+        global _early
+        if _early is None:
+            _early = signum
+
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, note)
+
+
+def early_signal() -> int | None:
+    return _early
+
+
 def reset() -> None:
     """Forget an earlier signal (a new rl-train in the same process, as the tests run it)."""
     global _first
@@ -86,6 +106,8 @@ class GracefulStop:
             raise KeyboardInterrupt
 
     def install(self) -> GracefulStop:
+        if _first is None and _early is not None:  # it came while the command was importing
+            self._handle(_early, None)
         if _first is not None and self.signum is None:
             self.signum = _first  # a signal during start-up stops at the first safe point
         for signum in self.WATCHED:

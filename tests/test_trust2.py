@@ -435,3 +435,39 @@ def test_the_sweep_parents_handler_only_sets_a_flag():
         stop.uninstall()
         signals.reset()
     assert sys.getrefcount(stop) > 0
+
+
+@pytest.mark.parametrize("delay", [0.15, 0.3, 0.5])
+def test_a_signal_while_rl_train_still_imports_is_one_line(delay, tmp_path):
+    """SIGINT 0.1-0.5 s after start came while Python imported hydra: a KeyboardInterrupt traceback from the
+    imports. The entry point (rl_cli/launch.py) notes it from its first line, and the start-up stops with one."""
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    proc = subprocess.Popen([str(RL_TRAIN), *TINY, f"hydra.run.dir={tmp_path / 'run'}"], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert lines == ["stopped by SIGINT during start-up, before anything was written"], err
+
+
+def test_the_other_commands_stop_after_their_imports_on_a_signal_noted_during_them(capsys):
+    """rl-eval, rl-export and rl-report have nothing to save: a signal noted while they imported stops them with one
+    line and 128 + its number, before they read anything."""
+    from rl_cli import launch, signals
+
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        signals.catch_early()
+        assert signals.early_signal() is None
+        os.kill(os.getpid(), signal.SIGTERM)  # noted, not acted on
+        assert signals.early_signal() == signal.SIGTERM
+        with pytest.raises(SystemExit) as stopped:
+            launch._stop_if_noted("rl-report")
+        assert stopped.value.code == 128 + signal.SIGTERM
+        assert capsys.readouterr().err == "rl-report: stopped by SIGTERM during start-up\n"
+    finally:
+        signals._early = None
+        for signum, handler in saved.items():
+            signal.signal(signum, handler)
