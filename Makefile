@@ -5,6 +5,7 @@ VENV        ?= .venv
 #   make TORCH_SPEC='torch==2.5.1' TORCH_INDEX='--index-url https://download.pytorch.org/whl/cu124'
 TORCH_SPEC  ?= torch==2.13.0
 TORCH_INDEX ?=
+# what `make test` (and lint, test-fast) installs; `make train` installs the package alone (base: no extras)
 EXTRAS      ?= dev
 TRAIN_ARGS  ?=
 PYTEST_ARGS ?=
@@ -16,6 +17,7 @@ MINUTES ?= 120
 
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(EXTRAS)
+BASE   := $(VENV)/.installed-base
 export MUJOCO_GL ?= egl
 
 .PHONY: venv system-deps train test test-fast lint bench benchmark benchmark-collect clean
@@ -29,14 +31,17 @@ system-deps:
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libgl1 libegl-mesa0 libgbm1; \
 	  else echo "warning: libEGL not found: install Mesa EGL (Debian: libegl1 libegl-mesa0) for offscreen video"; fi; }
 
-$(STAMP): pyproject.toml | system-deps
+# .installed-<extras>: the venv with CPU torch first, then the package with those extras ("base": none)
+$(VENV)/.installed-%: pyproject.toml | system-deps
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet $(TORCH_INDEX) "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install --quiet -e ".[$(EXTRAS)]"
+	$(BIN)/python -m pip install --quiet -e "$(if $(filter base,$*),.,.[$*])"
 	touch $@
 
-train: venv
+# a first run needs the package alone (TensorBoard, the MuJoCo tasks, video), not the test, lint, tracker and
+# launcher extras
+train: $(BASE)
 	$(BIN)/rl-train experiment=quickstart $(TRAIN_ARGS)
 
 test: venv
