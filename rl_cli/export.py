@@ -36,6 +36,8 @@ from rl_cli.evaluate import (
 )
 
 FORMATS = {"onnx": ".onnx", "torchscript": ".pt"}
+# the names that say a format: a file under another format's name would be opened as that format and fail
+OTHER_SUFFIXES = {"onnx": (".onnx",), "torchscript": (".pt", ".pth", ".ts")}
 ONNX_PACKAGES = ("onnx", "onnxruntime")
 ONNX_OPSET = 17
 INPUT, OUTPUT, BATCH = "obs", "action", "batch"
@@ -61,6 +63,12 @@ def parse_args(argv: list[str]) -> ExportArgs:
         raise ConfigError(f"{given}: must be one of {', '.join(FORMATS)}")
     if args.out is not None:
         out = Path(args.out)
+        named = {suffix: name for name, suffixes in OTHER_SUFFIXES.items() if name != args.format
+                 for suffix in suffixes}.get(out.suffix.lower())
+        if named is not None:
+            wanted = FORMATS[args.format]
+            raise ConfigError(f"out={out}: a {out.suffix} name says {named}, but format={args.format} writes "
+                              f"{wanted}: name it {out.with_suffix(wanted)} or give format={named}")
         check_out_path(out, is_export, "a file rl-export wrote")
         meta = metadata_path(out)
         if meta.exists() and not is_export(out):

@@ -190,6 +190,11 @@ def test_bad_input_is_one_line_and_writes_nothing(runs, tmp_path, monkeypatch):
         ([f"run={run}", "checkpoint=nope.pt", "format=onnx"], "no such file"),
         ([f"run={run}", "format=onnx", f"out={tmp_path}"], "is a directory"),
         (["format=onnx"], "run=<run dir> or checkpoint=<file.pt> is required"),
+        # a file under another format's name (issue 43: TorchScript was written as policy.onnx)
+        ([f"run={run}", "format=torchscript", f"out={tmp_path / 'policy.onnx'}"],
+         f"a .onnx name says onnx, but format=torchscript writes .pt: name it {tmp_path / 'policy.pt'} or give "
+         "format=onnx"),
+        ([f"run={run}", "format=onnx", f"out={tmp_path / 'policy.pt'}"], "a .pt name says torchscript"),
     ]
     for args, message in cases:
         result = export_cli(*args)
