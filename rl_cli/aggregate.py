@@ -188,5 +188,5 @@ def plot_aggregate(rows: Sequence[Mapping[str, object]], path: Path, confidence:
         ax.grid(axis="x", alpha=0.3)
     fig.suptitle(f"{confidence:.0%} stratified bootstrap intervals", fontsize="medium")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")
     plt.close(fig)

@@ -3,10 +3,14 @@ rl-eval's results and videos)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+
+from rl_cli.errors import WriteError
 
 
 def current_umask() -> int:
@@ -29,6 +33,22 @@ def temp_beside(path: Path) -> Path:
     os.close(fd)
     os.chmod(name, 0o666 & ~current_umask())
     return Path(name)
+
+
+@contextlib.contextmanager
+def written_whole(path: Path) -> Iterator[Path]:
+    """A temp file beside ``path`` to write, renamed onto it once the block ends; if the block fails (a full disk)
+    the temp file goes and ``path`` is as it was, never a file cut short."""
+    temp = temp_beside(path)
+    try:
+        yield temp
+        os.replace(temp, path)
+    except WriteError:
+        raise
+    except OSError as exc:  # a library writing through a file object leaves the error without a file name
+        raise WriteError(f"cannot write {path}: {exc.strerror or exc}; it was left as it was") from exc
+    finally:
+        temp.unlink(missing_ok=True)
 
 
 # .<name>.<writer pid>.partial[.mp4]: rl-train's start-up cleanup leaves a temp file alone while its writer lives

@@ -35,3 +35,12 @@ def require(ok: bool, key: str, allowed: str, value: object) -> None:
     """The one-line refusal of a config value: ``key=value is not allowed: must be <allowed>``."""
     if not ok:
         raise ConfigError(f"{key}={value!r} is not allowed: must be {allowed}")
+
+
+def os_error_line(exc: OSError) -> str:
+    """One line for a failed read or write: a WriteError's own (it names its file), else the file the error
+    carries, where it carries one."""
+    if isinstance(exc, WriteError):
+        return str(exc)
+    where = f" {exc.filename}" if exc.filename else ""
+    return f"cannot write or read{where}: {exc.strerror or exc}"

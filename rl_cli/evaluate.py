@@ -24,7 +24,7 @@ from omegaconf import OmegaConf
 
 from rl_cli.atomic import partial_beside
 from rl_cli.config_errors import format_config_error, is_config_error
-from rl_cli.errors import CheckpointError, ConfigError
+from rl_cli.errors import CheckpointError, ConfigError, WriteError, os_error_line
 from rl_cli.paths import owning_run
 
 
@@ -205,6 +205,8 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
     try:
         partial.write_text(json.dumps(_finite_or_none(report), indent=2, allow_nan=False) + "\n")
         os.replace(partial, out)
+    except OSError as exc:
+        raise WriteError(f"cannot write {out}: {exc.strerror or exc}; nothing was written") from exc
     finally:
         partial.unlink(missing_ok=True)
     return {**report, "json": str(out)}
@@ -237,7 +239,7 @@ def exit_on_error(exc: Exception) -> None:
         print(f"error: {format_config_error(exc)}", file=sys.stderr)
         sys.exit(2)
     if isinstance(exc, OSError):
-        print(f"error: cannot write or read {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"error: {os_error_line(exc)}", file=sys.stderr)
         sys.exit(1)
     first = (str(exc).strip().splitlines() or [""])[0]
     print(f"error: unexpected {type(exc).__name__}: {first} (HYDRA_FULL_ERROR=1 shows the traceback)",

@@ -13,6 +13,7 @@ torch.jit.load) and checked against the policy on random observations. ONNX need
 from __future__ import annotations
 
 import importlib
+import io
 import json
 import os
 import sys
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from rl_cli.atomic import temp_beside
-from rl_cli.errors import ConfigError
+from rl_cli.errors import ConfigError, WriteError
 from rl_cli.evaluate import (
     _finite_or_none,
     check_out_path,
@@ -106,9 +107,11 @@ def write_onnx(module: Any, example: Any, path: Path) -> None:
 
     with warnings.catch_warnings():  # the TorchScript-based exporter: needs onnx only, no onnxscript
         warnings.simplefilter("ignore")
-        torch.onnx.export(module, (example,), str(path), input_names=[INPUT], output_names=[OUTPUT],
+        buffer = io.BytesIO()
+        torch.onnx.export(module, (example,), buffer, input_names=[INPUT], output_names=[OUTPUT],
                           dynamic_axes={INPUT: {0: BATCH}, OUTPUT: {0: BATCH}}, opset_version=ONNX_OPSET,
                           dynamo=False)
+    path.write_bytes(buffer.getvalue())  # Python's write: a full disk is an OSError, not an abort inside torch
     import onnx
 
     onnx.checker.check_model(str(path))
@@ -127,7 +130,9 @@ def write_torchscript(module: Any, example: Any, path: Path) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         traced = torch.jit.trace(module, example)
-    torch.jit.save(traced, str(path))
+    buffer = io.BytesIO()
+    torch.jit.save(traced, buffer)
+    path.write_bytes(buffer.getvalue())  # Python's write: a full disk is an OSError, not an abort inside torch
 
 
 def run_torchscript(path: Path, obs: np.ndarray) -> np.ndarray:
@@ -182,6 +187,10 @@ def export(args: ExportArgs) -> dict[str, Any]:
         temps[1].write_text(json.dumps(_finite_or_none(meta), indent=2, allow_nan=False) + "\n")
         os.replace(temps[0], out)
         os.replace(temps[1], meta_path)
+    except WriteError:
+        raise
+    except OSError as exc:  # torch.jit.save and onnx write through file objects: the error carries no file name
+        raise WriteError(f"cannot write {out}: {exc.strerror or exc}; nothing was written") from exc
     finally:
         for temp in temps:
             temp.unlink(missing_ok=True)

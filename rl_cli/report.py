@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from rl_cli import aggregate
-from rl_cli.errors import ConfigError, RunDirError
+from rl_cli.atomic import written_whole
+from rl_cli.errors import ConfigError, RunDirError, os_error_line
 from rl_cli.rundir import check_can_write
 from rl_cli.runs import RunRecord, find_runs
 
@@ -164,7 +165,7 @@ def plot_curves(groups: list[Group], path: Path, confidence: float, resamples: i
         ax.legend(fontsize="small")
     fig.suptitle(f"mean over seeds, {confidence:.0%} bootstrap CI", fontsize="medium")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")
     plt.close(fig)
 
 
@@ -240,6 +241,8 @@ def written_by_report(path: Path) -> bool:
             head = handle.read(4096)
     except OSError:
         return False
+    if not head:  # empty: nothing of anyone's to keep (an older rl-report cut short by a full disk left such files)
+        return True
     first = head.split(b"\n", 1)[0].decode("utf-8", "replace")
     if path.suffix == ".png":
         return head.startswith(b"\x89PNG") and b"Matplotlib" in head
@@ -290,24 +293,28 @@ def write_report(all_runs: list[RunRecord], out: Path, confidence: float = 0.95,
     rows = table_rows(groups, confidence, resamples)
     across, across_line = aggregate_table(groups, normalize, confidence, resamples)
     out.mkdir(parents=True, exist_ok=True)
+    # each file is written whole or not at all: a full disk leaves the earlier report's, never a file cut short
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        plot_curves(groups, out / "curves.png", confidence, resamples)
+        with written_whole(out / "curves.png") as temp:
+            plot_curves(groups, temp, confidence, resamples)
         if across:
-            aggregate.plot_aggregate(across, out / "aggregate.png", confidence)
+            with written_whole(out / "aggregate.png") as temp:
+                aggregate.plot_aggregate(across, temp, confidence)
     if not across:  # an earlier report's aggregate would no longer match these runs
         for stale in ("aggregate.csv", "aggregate.png"):
             (out / stale).unlink(missing_ok=True)
     else:
-        with open(out / "aggregate.csv", "w", newline="") as handle:
+        with written_whole(out / "aggregate.csv") as temp, open(temp, "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=AGGREGATE_FIELDS, lineterminator="\n")
             writer.writeheader()
             writer.writerows(across)
-    with open(out / "report.csv", "w", newline="") as handle:
+    with written_whole(out / "report.csv") as temp, open(temp, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=TABLE_FIELDS, lineterminator="\n")
         writer.writeheader()
         writer.writerows(rows)
-    write_markdown(rows, notes, runs, out / "report.md", confidence, across, across_line)
+    with written_whole(out / "report.md") as temp:
+        write_markdown(rows, notes, runs, temp, confidence, across, across_line)
     for note in notes:
         print(f"warning: {note}", file=sys.stderr)
     return out
@@ -339,7 +346,7 @@ def cli(argv: list[str] | None = None) -> None:
         if os.environ.get("HYDRA_FULL_ERROR") == "1":
             raise
         if isinstance(exc, OSError):
-            parser.exit(1, f"error: cannot write or read {exc.filename or ''}: {exc.strerror or exc}\n")
+            parser.exit(1, f"error: {os_error_line(exc)}\n")
         first = (str(exc).strip().splitlines() or [""])[0]
         parser.exit(1, f"error: unexpected {type(exc).__name__}: {first} (HYDRA_FULL_ERROR=1 shows the traceback)\n")
     extra = f", {out / 'aggregate.csv'}, {out / 'aggregate.png'}" if (out / "aggregate.csv").is_file() else ""

@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from rl_cli import callbacks, signals
 from rl_cli.config_errors import format_config_error, is_config_error, yaml_error_line
-from rl_cli.errors import CheckpointError, Diverged, RunDirError, RunDirRefused, WriteError
+from rl_cli.errors import CheckpointError, Diverged, RunDirError, RunDirRefused, WriteError, os_error_line
 from rl_cli.launchers import threads_for_job
 from rl_cli.paths import CONF_DIR
 from rl_cli.rundir import (
@@ -195,8 +195,7 @@ def _run_dir_not_made(exc: BaseException) -> str | None:
 
 
 def _os_error_line(exc: OSError) -> str:
-    where = f"{exc.filename}: " if exc.filename else ""
-    return f"cannot write or read {where}{exc.strerror or exc}"
+    return os_error_line(exc)
 
 
 def failure(exc: BaseException) -> tuple[int, str]:

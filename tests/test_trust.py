@@ -308,6 +308,33 @@ def test_disk_full_during_a_checkpoint_keeps_the_previous_one_valid(finished_run
     assert load(run / "checkpoints" / "last.pt")["counters"]["step"] == 400
 
 
+def _limited(limit: int):
+    def file_size_limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return file_size_limit
+
+
+def test_a_full_disk_under_rl_report_and_rl_export_names_the_file_and_the_retry_works(finished_run, tmp_path):
+    """A write cut short by a full disk (here a 20 kB limit per file: the tables fit, the PNGs and the policy do
+    not): one line naming the file, no file cut short or temp file left, and the same command afterwards works."""
+    sweep = tmp_path / "sweep"
+    copy_run(finished_run, tmp_path / "run")
+    sweep.mkdir()
+    (tmp_path / "run").rename(sweep / "run")
+    bindir = Path(sys.executable).parent
+    report = [str(bindir / "rl-report"), str(sweep)]
+    export = [str(bindir / "rl-export"), f"run={sweep / 'run'}", "format=torchscript", f"out={tmp_path / 'p.pt'}"]
+    for command, target in ((report, sweep / "curves.png"), (export, tmp_path / "p.pt")):
+        result = subprocess.run(command, capture_output=True, text=True, timeout=300, preexec_fn=_limited(20_000))
+        line = one_error_line(result, f"cannot write {target}: File too large", code=1)
+        assert not target.exists() and not list(target.parent.glob(f".{target.name}*")), line
+    assert sorted(p.name for p in sweep.iterdir()) == ["run"]  # nothing cut short: the retry is not refused
+    (sweep / "curves.png").write_bytes(b"")  # as an older rl-report cut short left it: empty, so replaceable
+    for command, target in ((report, sweep / "curves.png"), (export, tmp_path / "p.pt")):
+        result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0 and target.stat().st_size > 20_000, result.stderr
+
+
 def test_a_second_ctrl_c_during_the_final_checkpoint_leaves_only_complete_files(tmp_path):
     run = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
