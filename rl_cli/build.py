@@ -20,7 +20,7 @@ from rl_cli.algorithms.base import Agent
 from rl_cli.buffer import REPLAYS, ReplayBuffer
 from rl_cli.checkpoint import Checkpointer, Resumable
 from rl_cli.envs import make_env, make_render_env, make_vector_env, probe_env
-from rl_cli.errors import CheckpointError, ConfigError
+from rl_cli.errors import CheckpointError, ConfigError, first_line
 from rl_cli.logger import RunLogger
 from rl_cli.noise import NOISES, ExplorationNoise
 from rl_cli.precision import has_native_bf16
@@ -118,7 +118,7 @@ def load_agent_state(agent: Agent, agent_state: dict[str, Any], source: Any) -> 
     try:
         agent.load_state_dict(agent_state)
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
-        first = (str(exc).strip().splitlines() or [""])[0][:160]
+        first = first_line(exc, 160)
         raise CheckpointError(f"checkpoint {source} does not fit this run's agent ({type(exc).__name__}: "
                               f"{first})") from exc
 

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from rl_cli.atomic import temp_beside
-from rl_cli.errors import CheckpointError, WriteError
+from rl_cli.errors import CheckpointError, WriteError, first_line
 from rl_cli.paths import owning_run
 
 FORMAT = "rl_cli-checkpoint-1"
@@ -51,8 +51,8 @@ def save_atomic(state: dict[str, Any], path: Path) -> None:
         os.replace(tmp, path)
     except (OSError, RuntimeError) as exc:  # disk full, a size limit, read-only (torch reports RuntimeError)
         Path(tmp).unlink(missing_ok=True)
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).strip().splitlines()[0]
-        raise WriteError(f"cannot write {path} ({reason[:160]}; disk full?): the previous checkpoint is kept "
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else first_line(exc, 160)
+        raise WriteError(f"cannot write {path} ({reason}; disk full?): the previous checkpoint is kept "
                          "and stays valid") from exc
     except BaseException:  # a second Ctrl-C mid-write included: no partial file stays behind
         Path(tmp).unlink(missing_ok=True)
@@ -74,11 +74,10 @@ def load(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]
 
 
 def _describe(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    first = text[0] if text else type(exc).__name__
+    first = first_line(exc, 160)
     if "Weights only load failed" in first or "Unsupported global" in str(exc):
         return "refused: it holds a pickled object that weights-only loading does not allow"
-    return f"unreadable ({type(exc).__name__}: {first[:160]})"
+    return f"unreadable ({type(exc).__name__}: {first})"
 
 
 # What every checkpoint holds, and the type of each part: a file with the tag but not this shape is refused.

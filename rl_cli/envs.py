@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-from rl_cli.errors import ConfigError
+from rl_cli.errors import ConfigError, first_line
 
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; read when MuJoCo first renders
@@ -99,7 +99,7 @@ def probe_env(env: gym.Env, env_id: str, kwargs: Mapping[str, Any] | None) -> No
         env.reset(seed=0)
         env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     except Exception as exc:
-        first = (str(exc).strip().splitlines() or [""])[0][:200]
+        first = first_line(exc)
         what = f"with env.kwargs={dict(kwargs)}" if kwargs else "as configured"
         raise ConfigError(f"env.id={env_id!r} {what} fails on its first step ({type(exc).__name__}: {first})") \
             from exc

@@ -44,3 +44,14 @@ def os_error_line(exc: OSError) -> str:
         return str(exc)
     where = f" {exc.filename}" if exc.filename else ""
     return f"cannot write or read{where}: {exc.strerror or exc}"
+
+
+def first_line(error: BaseException | str, limit: int = 200) -> str:
+    """The first line of an error's message, for a one-line report; a longer one ends at a word with ' ...' so it
+    reads as shortened rather than cut mid-word."""
+    lines = str(error).strip().splitlines()
+    line = lines[0].strip() if lines else (type(error).__name__ if isinstance(error, BaseException) else "")
+    if len(line) <= limit:
+        return line
+    cut = line[:limit].rsplit(" ", 1)[0].rstrip(",;:(")
+    return f"{cut} ..."

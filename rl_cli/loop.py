@@ -20,7 +20,7 @@ from torch import Tensor
 from rl_cli.build import Components, LoopSettings
 from rl_cli.checkpoint import Resumable, restore_rng, rng_state
 from rl_cli.envs import restore_vector_env, vector_env_snapshot
-from rl_cli.errors import CheckpointError, Diverged
+from rl_cli.errors import CheckpointError, Diverged, first_line
 from rl_cli.evaluation import record_episode, run_episodes
 from rl_cli.logger import hparams_from_config
 from rl_cli.signals import GracefulStop, StopRequested
@@ -157,7 +157,7 @@ def restore(c: Components, state: LoopState, resumable: Resumable) -> None:
         if resumable.buffer is not None:
             c.buffer.load_state_dict(resumable.buffer)
     except (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
-        what = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:200]
+        what = f"{type(exc).__name__}: {first_line(exc, 180)}"
         raise CheckpointError(f"checkpoint {resumable.path} does not fit this run ({what})") from exc
 
 

@@ -15,7 +15,7 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from rl_cli.atomic import temp_beside
-from rl_cli.errors import ConfigError
+from rl_cli.errors import ConfigError, first_line
 
 INDEX_FIELDS = ("job", "status", "last_eval_step", "total_steps", "final_return", "overrides", "dir", "error", "log")
 # A sweep job that failed leaves this file in its directory: the one-line error, then the traceback.
@@ -79,8 +79,7 @@ def _load_yaml(path: Path, kind: type, what: str) -> Any:
     try:
         value = OmegaConf.to_container(OmegaConf.load(path), resolve=False)
     except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"{path}: cannot be read as {what} ({first[:160]})") from exc
+        raise ConfigError(f"{path}: cannot be read as {what} ({first_line(exc, 160)})") from exc
     if not isinstance(value, kind):
         raise ConfigError(f"{path}: should hold {what}, holds a {type(value).__name__}")
     return value

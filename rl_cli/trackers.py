@@ -25,7 +25,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from rl_cli.errors import ConfigError
+from rl_cli.errors import ConfigError, first_line
 from rl_cli.schema import flatten
 
 IDS_FILE = "trackers.json"  # tracker run ids, so that a resumed run continues the same tracker runs
@@ -140,7 +140,7 @@ class MlflowTracker(Tracker):
         try:
             self.client = MlflowClient(tracking_uri=uri)
         except MlflowException as exc:
-            first = (str(exc).strip().splitlines() or [""])[0][:200]
+            first = first_line(exc)
             raise ConfigError(f"logger.mlflow.tracking_uri={uri!r} cannot be used: {first}") from exc
         self.run_id: str | None = None
 
@@ -214,7 +214,7 @@ class TrackerSet:
                 call(tracker)
             except Exception as exc:
                 self.trackers.remove(tracker)
-                first = (str(exc).strip().splitlines() or [""])[0][:200]
+                first = first_line(exc)
                 print(f"warning: logger.{tracker.backend} failed to {what} ({type(exc).__name__}: {first}): it is "
                       "off for the rest of this run (TensorBoard and the CSVs have everything)", file=sys.stderr)
                 self._close_one(tracker, finished=False)
@@ -227,7 +227,7 @@ class TrackerSet:
             except ConfigError:
                 raise
             except Exception as exc:
-                first = (str(exc).strip().splitlines() or [""])[0][:200]
+                first = first_line(exc)
                 raise ConfigError(f"logger.{tracker.backend}: could not start a run ({type(exc).__name__}: "
                                   f"{first})") from exc
         if self.trackers:

@@ -139,3 +139,13 @@ def test_a_run_directory_that_cannot_be_made_exits_2_naming_it(where, tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: hydra.run.dir={run_dir}: cannot create it ("), lines
     assert "Traceback" not in result.stderr
+
+
+def test_a_long_error_line_is_shortened_at_a_word_not_cut_mid_sentence():
+    from rl_cli.errors import first_line
+
+    long = "Error(s) in loading state_dict for Actor: " + " ".join(f"size mismatch for l{i}.weight" for i in range(20))
+    short = first_line(RuntimeError(long + "\nsecond line"), 120)
+    assert short.endswith(" ...") and len(short) <= 124 and long.startswith(short[:-4])
+    assert long[len(short) - 4] == " "  # the cut falls between two words
+    assert first_line(ValueError("one line\nmore")) == "one line" and first_line(KeyError()) == "KeyError"
