@@ -120,14 +120,20 @@ def test_a_lock_left_by_a_dead_process_is_taken_over(tmp_path, reference_600):
 # --- 3. resume never destroys ------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("change", ["algo=ddpg", "env.id=MountainCarContinuous-v0", "seed=4"])
-def test_a_refused_resume_of_another_run_leaves_the_target_as_it_was(change, finished_run, tmp_path):
+@pytest.mark.parametrize(("change", "key"), [("algo=ddpg", "algo.n_critics"),
+                                           ("env.id=MountainCarContinuous-v0", "env.id"), ("seed=4", "seed")])
+def test_a_refused_resume_of_another_run_leaves_the_target_as_it_was(change, key, finished_run, tmp_path):
+    """Refused for the change itself (the compatibility check names the key), into a fresh directory as into a
+    used one: a used directory alone would be refused whatever the change."""
     target = tmp_path / "target"
     assert rl_train(*TINY, "seed=1", "total_steps=200", f"hydra.run.dir={target}").returncode == 0
     before = snapshot(target)
-    line = one_error_line(rl_train(*TINY, change, f"resume={finished_run}", f"hydra.run.dir={target}"), "")
-    assert "resume:" in line or "already holds a run" in line
+    needle = f"resume: the checkpoint was made with {key}="
+    one_error_line(rl_train(*TINY, change, f"resume={finished_run}", f"hydra.run.dir={target}"), needle, code=2)
     assert snapshot(target) == before
+    fresh = tmp_path / "fresh"
+    one_error_line(rl_train(*TINY, change, f"resume={finished_run}", f"hydra.run.dir={fresh}"), needle, code=2)
+    assert not (fresh / ".hydra").exists() and not (fresh / "checkpoints").exists()
 
 
 def test_resuming_another_run_into_a_used_directory_is_refused_even_when_compatible(finished_run, tmp_path):
