@@ -20,6 +20,8 @@ one-step TD3's -113 on seed 0 would leave the n-step test nothing to tell apart.
 
 from __future__ import annotations
 
+import fcntl
+
 import pytest
 
 from rl_cli.train import train
@@ -46,15 +48,34 @@ def test_quickstart_solves_inverted_pendulum(tmp_path):
     assert final >= 900, f"TD3 on InvertedPendulum-v5 eval returns: {returns}"
 
 
+@pytest.fixture(scope="session")
+def one_step_td3(tmp_path_factory, worker_id) -> float:
+    """One-step TD3's PENDULUM run, made once for the session and shared by the xdist workers (a file lock in the
+    session's own temp root): test_pendulum_10k_steps checks it, the n-step test compares with it."""
+    base = tmp_path_factory.getbasetemp()
+    root = base if worker_id == "master" else base.parent  # the workers' common folder, new each session
+    run = root / "td3_pendulum_10k"
+    with open(root / "td3_pendulum_10k.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (root / "td3_pendulum_10k.final").exists():
+            final = train(compose_cfg([*PENDULUM, "algo=td3"]), run_dir=run)
+            (root / "td3_pendulum_10k.final").write_text(repr(final))
+        return float((root / "td3_pendulum_10k.final").read_text())
+
+
 @pytest.mark.parametrize("algo", algo_options())
-def test_pendulum_10k_steps(algo, tmp_path):
-    final = train(compose_cfg([*PENDULUM, f"algo={algo}"]), run_dir=tmp_path)
+def test_pendulum_10k_steps(algo, tmp_path, request):
+    if algo == "td3":
+        final = request.getfixturevalue("one_step_td3")
+    else:
+        final = train(compose_cfg([*PENDULUM, f"algo={algo}"]), run_dir=tmp_path)
     assert final >= -250, f"{algo} on Pendulum-v1 reached {final:.1f} after 10k steps"
 
 
-def test_td3_n_step_3_pendulum_10k_steps(tmp_path):
+def test_td3_n_step_3_pendulum_10k_steps(one_step_td3, tmp_path):
     """3-step returns (algo.n_step=3), checked by hand for seeds 0, 1 and 2: -112, -133, -120, where one-step TD3
-    reaches -202 on seed 0 (test_pendulum_10k_steps): the threshold sits between the two, so an n-step target that
-    learns no better than the one-step one fails."""
+    reaches -202 on seed 0. Compared with the one-step run of the same seed in the same session: an n-step path
+    that fell back to one step would give that run's numbers exactly, and one that learns no better fails too."""
     final = train(compose_cfg([*PENDULUM, "algo=td3", "algo.n_step=3"]), run_dir=tmp_path)
     assert final >= -180, f"TD3 with algo.n_step=3 on Pendulum-v1 reached {final:.1f} after 10k steps"
+    assert final > one_step_td3, f"n-step {final:.1f} against one-step {one_step_td3:.1f} on the same seed"
