@@ -259,3 +259,21 @@ def test_like_for_like_puts_paper_preset_and_defaults_in_one_row_and_aggregates_
     iqm_line = next(line for line in text.splitlines() if line.startswith("| IQM"))
     assert f"| {sum(scores[3:9]) / 6:.2f} [" in iqm_line and "- (0 of 4 tasks at 3 seeds)" in iqm_line
     assert 'typical" TD3 figures, with no step budget: HalfCheetah ~10,000' in text
+
+
+@pytest.mark.parametrize("damage", ["torn", "empty", "short"])
+def test_a_damaged_record_stops_collect_with_its_name_and_status_says_so(damage, bench, capsys, monkeypatch):
+    """A torn, empty or short record once left a seed out of a mean, or put a 295k value under "at 300k", or gave
+    a traceback: every table is built from whole runs or not at all."""
+    queue = cells(("td3", "hopper", 0, 40), ("td3", "hopper", 1, 40))
+    record = queue[1].record
+    text = record.read_text()
+    lines = text.splitlines(keepends=True)
+    record.write_text({"torn": text[: len(text) - 7], "empty": "", "short": "".join(lines[:-1])}[damage])
+    with pytest.raises(run.RecordError, match=rf"^1 record\(s\) not a whole run, nothing rebuilt: .*{record.name}"):
+        run.recorded_runs(queue)
+    assert run.record_problem(queue[0]) is None and run.record_problem(queue[1]) is not None
+    monkeypatch.setattr(run, "read_queue", lambda path=run.QUEUE: queue)  # --status reads queue.csv otherwise
+    run.status()
+    status = capsys.readouterr().out
+    assert "td3 Hopper-v5 seed 1" in status and "damaged record" in status

@@ -524,11 +524,40 @@ def collect_local(cells: list[Cell]) -> list[str]:
     return added
 
 
+class RecordError(ValueError):
+    """A committed record that is not a whole run: named with what is wrong, never left out of a table quietly."""
+
+
+def record_problem(cell: Cell) -> str | None:
+    """What keeps the cell's record from being a whole run (None when it is one, or when there is none)."""
+    sys.path.insert(0, str(REPO))
+    from rl_cli.errors import ConfigError
+    from rl_cli.runs import read_eval_csv
+
+    if not cell.record.is_file():
+        return None
+    try:
+        steps, _, problems, mixed = read_eval_csv(cell.record)
+    except (ConfigError, OSError) as exc:
+        return str(exc)
+    if problems or mixed:
+        return problems[0]
+    if not steps or steps[-1] != STEPS:
+        return f"{cell.record}: ends at step {steps[-1] if steps else 'none'}, not at {STEPS}"
+    return None
+
+
 def recorded_runs(cells: list[Cell]) -> list:
-    """The recorded CSVs as rl-report's run records (config from the queue cell each file belongs to)."""
+    """The recorded CSVs as rl-report's run records (config from the queue cell each file belongs to). A record
+    that is not a whole run (torn, empty, ending before 300k) is a RecordError: tables built without it would
+    quietly drop a seed from a mean."""
     sys.path.insert(0, str(REPO))
     from rl_cli.runs import RunRecord, read_eval_csv
 
+    damaged = [problem for cell in cells if (problem := record_problem(cell)) is not None]
+    if damaged:
+        raise RecordError(f"{len(damaged)} record(s) not a whole run, nothing rebuilt: {'; '.join(damaged)} "
+                          "(restore them from git, or remove them to run their cells again)")
     runs = []
     for cell in cells:
         if cell.record.is_file():
@@ -689,7 +718,9 @@ def status() -> None:
     print(f"driver: {'running, pid ' + str(pid) if pid else 'not running'}")
     ledger = read_ledger()
     for cell in read_queue():
-        if cell.record.is_file():
+        if (problem := record_problem(cell)) is not None:
+            state = f"damaged record: {problem}"
+        elif cell.record.is_file():
             state = "recorded"
         elif (step := checkpoint_step(cell.run_dir)) or cell.run_dir.is_dir():
             state = f"local run, checkpoint at step {step}"
@@ -713,7 +744,7 @@ def main() -> None:
     args = parser.parse_args()
     try:
         run_action(args)
-    except QueueError as exc:
+    except (QueueError, RecordError) as exc:
         sys.exit(f"error: {exc}")
 
 
