@@ -95,6 +95,23 @@ def group_runs(runs: list[RunRecord]) -> list[Group]:
     return [Group(env, variant, members) for (env, variant), members in sorted(groups.items())]
 
 
+def count_each_seed_once(groups: list[Group]) -> tuple[list[Group], list[str]]:
+    """A seed counts once in its group: a second run of the same seed and configuration (a copied job directory,
+    a rerun elsewhere) would pass for another seed and narrow the interval. The first by path is kept; a note
+    names the others."""
+    kept_groups, notes = [], []
+    for group in groups:
+        kept: dict[object, RunRecord] = {}
+        for run in sorted(group.runs, key=lambda r: str(r.path)):
+            if run.seed is not None and run.seed in kept:
+                notes.append(f"{group.env} / {group.variant}: seed {run.seed} again in {run.path} (as in "
+                             f"{kept[run.seed].path}): counted once")
+                continue
+            kept[run.seed if run.seed is not None else id(run)] = run
+        kept_groups.append(Group(group.env, group.variant, list(kept.values())))
+    return kept_groups, notes
+
+
 def curve(group: Group, confidence: float, resamples: int) -> tuple[np.ndarray, ...]:
     """(steps, mean, ci_low, ci_high, seeds) at every eval step any run of the group reached."""
     by_step: dict[int, list[float]] = defaultdict(list)
@@ -287,7 +304,9 @@ def write_report(all_runs: list[RunRecord], out: Path, confidence: float = 0.95,
     runs = [r for r in all_runs if r.eval_steps and not r.mixed]
     if not runs:
         raise ConfigError("no run has an evaluation row yet")
-    groups = group_runs(runs)
+    groups, repeated = count_each_seed_once(group_runs(runs))
+    notes += repeated
+    runs = [run for group in groups for run in group.runs]
     check_references(groups, normalize)
     notes += check_runs(runs, groups)
     rows = table_rows(groups, confidence, resamples)

@@ -173,3 +173,17 @@ def test_a_report_rewritten_into_its_own_directory_replaces_its_files(tmp_path):
     assert result.returncode == 0, result.stderr
     assert sorted(p.name for p in out.iterdir()) == ["curves.png", "report.csv", "report.md"]
     assert sorted(row["env"] for row in read_csv(out / "report.csv")) == ["HalfCheetah-v5", "Hopper-v5"]
+
+
+def test_a_copied_job_directory_counts_its_seed_once_and_says_so(tmp_path, capsys):
+    """A copy of a job (same seed, same config) once passed for a second seed: the mean moved and the interval
+    narrowed with no word. It counts once, with a warning naming both directories."""
+    for i, (seed, final) in enumerate(((0, 10.0), (1, 30.0))):
+        make_run(tmp_path / "sweep" / f"{i}_job", "td3", "Hopper-v5", seed, [1000, 2000], [0.0, final])
+    subprocess.run(["cp", "-a", str(tmp_path / "sweep" / "1_job"), str(tmp_path / "sweep" / "2_copy")], check=True)
+    out = report([tmp_path / "sweep"], None, resamples=200)
+    row = read_csv(out / "report.csv")[0]
+    assert int(row["seeds"]) == 2 and float(row["mean"]) == pytest.approx(20.0)  # not 3 seeds, mean 23.3
+    err = capsys.readouterr().err
+    sweep = tmp_path / "sweep"
+    assert f"seed 1 again in {sweep / '2_copy'} (as in {sweep / '1_job'}): counted once" in err
