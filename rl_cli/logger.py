@@ -68,7 +68,7 @@ class CsvLog:
         self.fields = fields
         self.last_step: int | None = None  # of the rows kept from before the resume
         if resume_step is not None:
-            self.last_step = repair_csv(path, resume_step).last_step
+            self.last_step = repair_csv(path, resume_step, fields).last_step
         new = resume_step is None or not path.exists() or path.stat().st_size == 0
         self.file: TextIO = open(path, "w" if new else "a", newline="")  # noqa: SIM115 (open for the whole run)
         self.writer = csv.writer(self.file, lineterminator="\n")

@@ -16,6 +16,7 @@ import os
 import re
 import shutil
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -187,12 +188,14 @@ def _valid_row(line: str, fields: list[str], width: int) -> bool:
     return True
 
 
-def repair_csv(path: Path, step: int) -> CsvRepair:
+def repair_csv(path: Path, step: int, header: Sequence[str] | None = None) -> CsvRepair:
     """Keep the header and every valid row up to ``step``, in order; set each damaged row aside.
 
-    A damaged row (torn by a kill, garbage) never costs the valid rows after it: it is moved to ``<csv>.damaged``
-    and named in one line, unless its step is past ``step`` (then it is dropped like the valid rows there, which the
-    resumed run writes again). Nothing is ever appended after a torn row.
+    A damaged row (torn by a kill, garbage, or a step that does not follow the row before: a duplicate) never costs
+    the valid rows after it: it is moved to ``<csv>.damaged`` and named in one line, unless its step is past
+    ``step`` (then it is dropped like the valid rows there, which the resumed run writes again). Nothing is ever
+    appended after a torn row. A damaged header line is replaced by ``header`` (the one the writer writes) and set
+    aside too, so the rows under it stay readable.
     """
     repair = CsvRepair()
     if not path.exists():
@@ -200,7 +203,12 @@ def repair_csv(path: Path, step: int) -> CsvRepair:
     lines = path.read_text(errors="replace").splitlines(keepends=True)
     if not lines:
         return repair
-    if not lines[0].endswith("\n"):
+    expected = ",".join(header) + "\n" if header is not None else None
+    if expected is not None and lines[0] != expected:
+        _set_aside(path, lines, [1])
+        lines[0] = expected
+        repair.set_aside.append(1)
+    elif not lines[0].endswith("\n"):
         header_lost = list(range(1, len(lines) + 1))
         _set_aside(path, lines, header_lost)
         path.write_text("")
@@ -215,6 +223,9 @@ def repair_csv(path: Path, step: int) -> CsvRepair:
             if int(fields[0]) > step:
                 repair.dropped += 1
                 continue
+            if repair.last_step is not None and int(fields[0]) <= repair.last_step:
+                damaged.append(number)  # out of order: a duplicate would make the file read as two runs'
+                continue
             kept.append(line)
             repair.last_step = int(fields[0])
         elif head.isdigit() and int(head) > step:
@@ -223,9 +234,9 @@ def repair_csv(path: Path, step: int) -> CsvRepair:
             damaged.append(number)
     if damaged:
         _set_aside(path, lines, damaged)
-    if len(kept) != len(lines):
+    if len(kept) != len(lines) or repair.set_aside:
         path.write_text("".join(kept))
-    repair.set_aside = damaged
+    repair.set_aside += damaged
     return repair
 
 

@@ -97,6 +97,40 @@ def test_a_torn_header_sets_the_whole_file_aside(tmp_path):
     assert path.read_text() == "" and damaged_path(path).read_text() == "step,upd\n"
 
 
+@pytest.mark.parametrize("header", ["st\x00p,a,b\n", "step,a\n", "step,a,b,c\n", "garbage\n"])
+def test_a_damaged_header_is_replaced_and_every_row_under_it_kept(header, tmp_path, capsys):
+    """A damaged header line once sent every valid row to .damaged and kept itself, so rl-report could no longer
+    read the run: the writer's own header takes its place, and only the header line is set aside."""
+    path = tmp_path / "eval.csv"
+    body = ["100,1,2\n", "200,3,4\n", "300,5,6\n"]
+    path.write_text(header + "".join(body))
+    repair = repair_csv(path, 400, ("step", "a", "b"))
+    assert path.read_text() == "step,a,b\n" + "".join(body)
+    assert damaged_path(path).read_text() == (header if header.endswith("\n") else header + "\n")
+    assert repair.set_aside == [1] and repair.last_step == 300
+    assert "(line 1) set aside" in capsys.readouterr().err
+
+
+def test_a_row_whose_step_does_not_follow_is_set_aside_with_a_warning(tmp_path, capsys):
+    """A duplicated row out of order was kept silently; rl-report then read the file as two runs' rows."""
+    path = tmp_path / "eval.csv"
+    path.write_text("step,a,b\n100,1,2\n200,3,4\n100,1,2\n300,5,6\n")
+    repair = repair_csv(path, 400, ("step", "a", "b"))
+    assert path.read_text() == "step,a,b\n100,1,2\n200,3,4\n300,5,6\n"
+    assert damaged_path(path).read_text() == "100,1,2\n" and repair.set_aside == [4]
+    assert "(line 4) set aside" in capsys.readouterr().err
+
+
+def test_a_resume_over_a_damaged_eval_header_gives_the_uninterrupted_runs_log(finished_run, reference_600, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    text = (run / "eval.csv").read_text()
+    (run / "eval.csv").write_text("st@p" + text[4:])  # the header's first field overwritten in place
+    result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+    assert result.returncode == 0, result.stderr
+    assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
+    assert len(warnings(result.stderr)) == 1 and "eval.csv.damaged" in result.stderr
+
+
 def test_an_eval_row_torn_at_the_checkpoints_step_is_recomputed(finished_run, reference_600, tmp_path):
     run = copy_run(finished_run, tmp_path / "run")
     text = (run / "eval.csv").read_text()
