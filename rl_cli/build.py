@@ -104,12 +104,18 @@ def build_agent(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.devic
 
 
 def build_policy(config: dict[str, Any], agent_state: dict[str, Any], obs_dim: int, act_dim: int,
-                 device: str = "cpu") -> Agent:
-    """A saved agent (weights and observation normaliser) from a checkpoint's config, for evaluation."""
+                 device: str = "cpu", source: Any = "the checkpoint") -> Agent:
+    """A saved agent (weights and observation normaliser) from a checkpoint's config, for evaluation and export;
+    a policy with a non-finite weight is refused (rl-eval would score it, rl-export refused it)."""
     # acting is fp32 in every precision (precision.py): only the updates use bf16
     cfg = OmegaConf.create({**upgrade_saved_config(config), "compile": False, "precision": "fp32"})
     agent = build_agent(cfg, obs_dim, act_dim, resolve_device(device))
-    load_agent_state(agent, agent_state, "the checkpoint")
+    load_agent_state(agent, agent_state, source)
+    policy = [agent.obs_normalizer, agent.policy_network()]
+    if not all(bool(torch.isfinite(t).all()) for module in policy for t in module.state_dict().values()
+               if t.is_floating_point()):
+        raise CheckpointError(f"checkpoint {source} holds a policy with non-finite weights (NaN or inf): it "
+                              "cannot be evaluated or exported")
     return agent
 
 

@@ -8,6 +8,7 @@ replay buffer, unless ``checkpoint.replay_buffer=false``), ``last.pt`` (a hard l
 
 from __future__ import annotations
 
+import hashlib
 import os
 import random
 import re
@@ -25,6 +26,9 @@ from rl_cli.errors import CheckpointError, WriteError, first_line
 from rl_cli.paths import owning_run
 
 FORMAT = "rl_cli-checkpoint-1"
+# A digest of everything else in the file, written with it and checked at every load: contents damaged in place
+# (a flipped bit, overwritten floats) are refused like a file that does not load (older files carry none).
+CHECKSUM_KEY = "rl_cli_checksum"
 # Kept in both a checkpoint and its buffer file, so a buffer file that is not the checkpoint's own is refused.
 TIE_KEY = "rl_cli_tie"
 _STEP_FILE = re.compile(r"^step_(\d+)\.pt$")
@@ -38,9 +42,44 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def _feed(digest: Any, value: Any) -> None:
+    """Every tensor's dtype, shape and bytes and every other value's repr, in a fixed order, into ``digest``."""
+    if isinstance(value, torch.Tensor):
+        tensor = value.detach().cpu().contiguous().reshape(-1)
+        digest.update(f"T{tensor.dtype}{tuple(value.shape)}".encode())
+        digest.update(memoryview(tensor.view(torch.uint8).numpy()))
+    elif isinstance(value, np.ndarray):
+        digest.update(f"A{value.dtype}{value.shape}".encode())
+        digest.update(np.ascontiguousarray(value).tobytes())
+    elif isinstance(value, dict):
+        digest.update(f"D{len(value)}".encode())
+        for key in sorted(value, key=repr):
+            digest.update(repr(key).encode())
+            _feed(digest, value[key])
+    elif isinstance(value, list | tuple):
+        digest.update(f"L{len(value)}".encode())
+        for item in value:
+            _feed(digest, item)
+    else:
+        digest.update(f"V{value!r}".encode())
+
+
+def state_checksum(state: dict[str, Any]) -> str:
+    digest = hashlib.blake2b(digest_size=16)
+    _feed(digest, {key: value for key, value in state.items() if key != CHECKSUM_KEY})
+    return digest.hexdigest()
+
+
+def verify_checksum(state: Any, path: Path, what: str = "checkpoint") -> None:
+    """A state whose checksum does not match what was written with it is damage, named with its file."""
+    if isinstance(state, dict) and CHECKSUM_KEY in state and state[CHECKSUM_KEY] != state_checksum(state):
+        raise CheckpointError(f"{what} {path} is damaged: its contents do not match the checksum written with it")
+
+
 def save_atomic(state: dict[str, Any], path: Path) -> None:
     """Write to a temp file in the same directory, fsync, then rename: a reader never sees a partial file."""
     path = Path(path)
+    state = {**state, CHECKSUM_KEY: state_checksum(state)}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_beside(path)
     try:
@@ -110,7 +149,9 @@ def load_validated(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint {path} is {_describe(exc)}") from exc
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {path} is not an rl_cli checkpoint (no '{FORMAT}' format tag)")
+    verify_checksum(state, path)
     check_structure(state, path)
+    state.pop(CHECKSUM_KEY, None)
     return state
 
 
@@ -253,8 +294,9 @@ class Checkpointer:
                 raise CheckpointError(f"replay buffer {buffer_file} is {_describe(exc)}") from exc
             if not isinstance(buffer, dict) or "size" not in buffer:
                 raise CheckpointError(f"replay buffer {buffer_file} is damaged: not a replay buffer state")
+            verify_checksum(buffer, buffer_file, "replay buffer")
             check_buffer_tie(Path(path), state, buffer_file, buffer)
-            buffer = {k: v for k, v in buffer.items() if k != TIE_KEY}
+            buffer = {k: v for k, v in buffer.items() if k not in (TIE_KEY, CHECKSUM_KEY)}
         return Resumable(path, state, buffer, source_run=owning_run(Path(path)))
 
 

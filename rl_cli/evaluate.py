@@ -177,7 +177,7 @@ def evaluate(args: EvalArgs) -> dict[str, Any]:
     seed = args.seed if args.seed is not None else config["seed"] + config["eval"]["seed_offset"]
     env = make_env(env_cfg["id"], env_cfg.get("kwargs"), env_cfg.get("max_episode_steps"))
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    agent = build_policy(config, state["agent"], obs_dim, act_dim, args.device)
+    agent = build_policy(config, state["agent"], obs_dim, act_dim, args.device, source=path)
     try:
         result = run_episodes(agent, env, args.episodes, seed)
     finally:

@@ -125,7 +125,7 @@ def policy_from_checkpoint(path: Path, device: str = "cpu") -> Policy:
     finally:
         env.close()
     obs_dim, act_dim = obs_space.shape[0], action_space.shape[0]
-    agent = build_policy(config, state["agent"], obs_dim, act_dim, device)
+    agent = build_policy(config, state["agent"], obs_dim, act_dim, device, source=path)
     eval_return, eval_step = _last_eval(state)
     info = PolicyInfo(
         algo=config["algo"]["name"], env=env_cfg["id"], checkpoint=str(path), step=int(state["counters"]["step"]),

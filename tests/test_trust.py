@@ -553,3 +553,68 @@ def test_a_noise_is_named_never_given_as_code():
     old = {"noise": {"_target_": "rl_cli.noise.OrnsteinUhlenbeckNoise", "sigma": 0.2}, "algo": {"name": "td3"}}
     assert upgrade_saved_config(old)["noise"] == {"kind": "ou", "sigma": 0.2}
     assert upgrade_saved_config({"noise": {"_target_": "os.system"}})["noise"] == {"kind": "os.system"}
+
+
+# --- damage to a checkpoint is detected, whatever its kind, and skipped (issue 43) -------------------------------
+
+
+def _overwrite_actor_floats(checkpoint: Path, count: int = 16) -> None:
+    """Overwrite ``count`` floats of the actor's first weight matrix in place: the file still loads."""
+    weight = next(v for k, v in load(checkpoint)["agent"]["actor"].items() if k.endswith("weight"))
+    data = checkpoint.read_bytes()
+    at = data.find(weight.flatten()[:count].numpy().tobytes())
+    assert at > 0, "the actor's bytes are stored as they are"
+    patched = data[:at] + torch.full((count,), 0.123).numpy().tobytes() + data[at + 4 * count:]
+    checkpoint.write_bytes(patched)
+    assert not torch.equal(load(checkpoint)["agent"]["actor"][next(k for k in load(checkpoint)["agent"]["actor"]
+                                                                 if k.endswith("weight"))], weight)
+
+
+def test_floats_overwritten_in_a_checkpoint_are_damage_everywhere(finished_run, reference_600, tmp_path):
+    """16 floats of the actor overwritten in place once passed rl-export's own check, gave rl-eval another score
+    and resumed without a word: the checksum written with every checkpoint is checked at every load."""
+    run = copy_run(finished_run, tmp_path / "run")
+    newest = run / "checkpoints" / "step_0000000400.pt"
+    _overwrite_actor_floats(newest)
+    bindir = Path(sys.executable).parent
+    for command in (["rl-eval", f"checkpoint={newest}", "episodes=1", f"out={tmp_path / 'e.json'}"],
+                    ["rl-export", f"checkpoint={newest}", "format=torchscript", f"out={tmp_path / 'p.pt'}"]):
+        result = subprocess.run([str(bindir / command[0]), *command[1:]], capture_output=True, text=True, timeout=300)
+        one_error_line(result, f"checkpoint {newest} is damaged: its contents do not match the checksum", code=2)
+    assert not (tmp_path / "e.json").exists() and not (tmp_path / "p.pt").exists()
+    result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+    assert result.returncode == 0, result.stderr
+    warned = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warned) == 1 and f"{newest} is damaged" in warned[0] and "trying an older checkpoint" in warned[0]
+    assert "resuming from" in result.stdout and "step_0000000200.pt" in result.stdout
+    assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
+
+
+def test_a_damaged_replay_buffer_file_falls_back_too(finished_run, tmp_path):
+    run = copy_run(finished_run, tmp_path / "run")
+    buffer_file = run / "checkpoints" / "step_0000000400.buffer.pt"
+    state = load(buffer_file)
+    data = buffer_file.read_bytes()
+    at = data.find(state["rew"][:8].numpy().tobytes())
+    assert at > 0
+    buffer_file.write_bytes(data[:at] + bytes(32) + data[at + 32:])
+    result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+    assert result.returncode == 0, result.stderr
+    assert f"replay buffer {buffer_file} is damaged" in result.stderr and "step_0000000200.pt" in result.stdout
+
+
+def test_a_policy_with_non_finite_weights_is_refused_by_rl_eval_as_by_rl_export(finished_run, tmp_path):
+    """A checkpoint whose actor is NaN (written whole, with a matching checksum): rl-eval scored it with exit 0."""
+    from rl_cli.checkpoint import save_atomic
+
+    state = load(finished_run / "checkpoints" / "best.pt")
+    state.pop("rl_cli_checksum", None)
+    name = next(k for k in state["agent"]["actor"] if k.endswith("weight"))
+    state["agent"]["actor"][name] = torch.full_like(state["agent"]["actor"][name], float("nan"))
+    nan = tmp_path / "nan.pt"
+    save_atomic(state, nan)
+    bindir = Path(sys.executable).parent
+    for command in (["rl-eval", f"checkpoint={nan}", "episodes=1", f"out={tmp_path / 'e.json'}"],
+                    ["rl-export", f"checkpoint={nan}", "format=torchscript", f"out={tmp_path / 'p.pt'}"]):
+        result = subprocess.run([str(bindir / command[0]), *command[1:]], capture_output=True, text=True, timeout=300)
+        one_error_line(result, f"checkpoint {nan} holds a policy with non-finite weights", code=2)
