@@ -46,6 +46,8 @@ def _feed(digest: Any, value: Any) -> None:
     """Every tensor's dtype, shape and bytes and every other value's repr, in a fixed order, into ``digest``."""
     if isinstance(value, torch.Tensor):
         tensor = value.detach().cpu().contiguous().reshape(-1)
+        if tensor.stride(-1) != 1:  # an empty or one-element view may keep a 0 stride
+            tensor = torch.empty_like(tensor, memory_format=torch.contiguous_format).copy_(tensor)
         digest.update(f"T{tensor.dtype}{tuple(value.shape)}".encode())
         digest.update(memoryview(tensor.view(torch.uint8).numpy()))
     elif isinstance(value, np.ndarray):
