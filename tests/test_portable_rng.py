@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_cli.checkpoint import load
+from rl_cli.checkpoint import load, save_atomic
 from rl_cli.rng import STATE_BYTES, device_change_note, load_generator, save_generator, saved_device
 
 from .conftest import algo_options, eval_cli, run_in_process, train_cli
@@ -81,8 +81,8 @@ def as_if_trained_on_cuda(source: Path, target: Path) -> Path:
     state["config"]["device"] = "cuda"
     buffer = load(source / "checkpoints" / state["buffer_file"])
     buffer["generator"] = cuda_state(6, 64)
-    torch.save(buffer, target / "checkpoints" / state["buffer_file"])
-    torch.save(state, target / "checkpoints" / step.name)
+    save_atomic(buffer, target / "checkpoints" / state["buffer_file"])  # with its own checksum, as a GPU run's
+    save_atomic(state, target / "checkpoints" / step.name)
     return target / "checkpoints" / step.name
 
 

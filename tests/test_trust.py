@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_cli.checkpoint import FORMAT, load
+from rl_cli.checkpoint import CHECKSUM_KEY, FORMAT, load
 from rl_cli.rundir import LOCK_NAME, RunDirLock, cut_csv
 
 from .conftest import REPO, TINY, compose_cfg, eval_cli, report_cli, train_cli
@@ -274,6 +274,7 @@ def test_a_tagged_checkpoint_with_the_wrong_structure_is_one_line(damage, finish
     else:
         state["agent"]["actor"]["out.weight"] = torch.zeros(7, 7)
     bad = tmp_path / "bad.pt"
+    state.pop(CHECKSUM_KEY)  # the structure checks, on a file whose checksum does not speak (an older one has none)
     torch.save({**state, "has_buffer": False}, bad)
     assert state.get("format") == FORMAT
     target = tmp_path / "new"
@@ -402,7 +403,12 @@ def test_rl_eval_json_stays_valid_json_when_returns_are_not_finite(tmp_path, mon
     # gymnasium's env checker warns about the NaN reward (a real warning); the failure itself is the last line
     assert result.returncode == 3 and "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].startswith("error: training diverged at step")
-    evaluated = rl_eval(f"checkpoint={run / 'checkpoints' / 'diverged.pt'}", "episodes=1",
+    # the diverged state's policy is NaN: refused (rl-export refuses it too); the step-200 policy is finite and the
+    # env's NaN returns must still give strict JSON
+    diverged = run / "checkpoints" / "diverged.pt"
+    one_error_line(rl_eval(f"checkpoint={diverged}", "episodes=1", f"out={tmp_path / 'x.json'}"),
+                   f"checkpoint {diverged} holds a policy with non-finite weights", code=2)
+    evaluated = rl_eval(f"checkpoint={run / 'checkpoints' / 'step_0000000200.pt'}", "episodes=1",
                         f"out={tmp_path / 'scores.json'}")
     assert evaluated.returncode == 0, evaluated.stderr
     report = _strict_json((tmp_path / "scores.json").read_text())
@@ -413,6 +419,9 @@ def test_rl_report_skips_a_torn_row_and_leaves_out_a_run_with_mixed_rows(finishe
     torn = copy_run(finished_run, tmp_path / "torn")
     mixed = copy_run(finished_run, tmp_path / "mixed")
     clean = copy_run(finished_run, tmp_path / "clean")
+    config = clean / ".hydra" / "config.yaml"  # another seed's run: a copy of the same seed would count once
+    assert "\nseed: 0\n" in config.read_text()
+    config.write_text(config.read_text().replace("\nseed: 0\n", "\nseed: 1\n"))
     (torn / "eval.csv").write_text((torn / "eval.csv").read_text() + "600,3,-99")
     rows = (mixed / "eval.csv").read_text().splitlines(keepends=True)
     (mixed / "eval.csv").write_text("".join(rows + rows[1:]))  # two seeds' rows in one file

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_cli.checkpoint import TIE_KEY, load
+from rl_cli.checkpoint import CHECKSUM_KEY, TIE_KEY, load
 from rl_cli.rundir import damaged_path, repair_csv
 
 from .conftest import RL_TRAIN, TINY, eval_cli, report_cli, train_cli
@@ -201,6 +201,7 @@ def test_a_checkpoint_from_before_the_tie_still_loads_and_resumes_exactly(finish
         path, buffer_path = run / "checkpoints" / f"step_{step}.pt", run / "checkpoints" / f"step_{step}.buffer.pt"
         state, buffer = load(path), load(buffer_path)
         assert state.pop("buffer_tie")["step"] == int(step) and buffer.pop(TIE_KEY)["step"] == int(step)
+        state.pop(CHECKSUM_KEY), buffer.pop(CHECKSUM_KEY)  # files from before the tie had no checksum either
         torch.save(state, path)
         torch.save(buffer, buffer_path)
     os.unlink(run / "checkpoints" / "last.pt")
