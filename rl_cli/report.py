@@ -35,8 +35,9 @@ from rl_cli.runs import RunRecord, find_runs
 
 # Overrides that never tell variants apart: the seed is what we aggregate over, the env has its own panel.
 # (``algo`` itself is in the label already; ``algo.tau=...`` and the like do make variants.)
-NOT_A_VARIANT = {"seed", "env", "resume", "algo", "threads", "device", "total_steps", "logger"}
-NOT_A_VARIANT_PREFIXES = ("env.", "hydra", "log.", "checkpoint.", "eval.", "logger.")
+# env.id and env.name name the task (runs group by it); env.kwargs, env.num_envs and the like change it: a variant
+NOT_A_VARIANT = {"seed", "env", "env.id", "env.name", "resume", "algo", "threads", "device", "total_steps", "logger"}
+NOT_A_VARIANT_PREFIXES = ("hydra", "log.", "checkpoint.", "eval.", "logger.")
 AGGREGATE_FIELDS = ("statistic", "x", "y", "tasks", "runs", "estimate", "ci_low", "ci_high", "score")
 TABLE_FIELDS = ("env", "variant", "seeds", "steps_min", "steps_max", "mean", "std", "iqm", "ci_low", "ci_high",
                 "finals")

@@ -187,3 +187,13 @@ def test_a_copied_job_directory_counts_its_seed_once_and_says_so(tmp_path, capsy
     err = capsys.readouterr().err
     sweep = tmp_path / "sweep"
     assert f"seed 1 again in {sweep / '2_copy'} (as in {sweep / '1_job'}): counted once" in err
+
+
+def test_an_env_kwargs_override_makes_a_variant_of_its_own(tmp_path):
+    """+env.kwargs.* changes the task (Ant's v4 observation): pooled with the plain runs it passed for their seeds."""
+    make_run(tmp_path / "sweep" / "0_job", "sac", "Ant-v5", 0, [1000, 2000], [0.0, 10.0])
+    make_run(tmp_path / "sweep" / "1_job", "sac", "Ant-v5", 0, [1000, 2000], [0.0, 30.0],
+             extra=("+env.kwargs.include_cfrc_ext_in_observation=false",))
+    out = report([tmp_path / "sweep"], None, resamples=200)
+    variants = {r["variant"]: float(r["mean"]) for r in read_csv(out / "report.csv")}
+    assert variants == {"sac": 10.0, "sac env.kwargs.include_cfrc_ext_in_observation=false": 30.0}
