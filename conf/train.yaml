@@ -2,9 +2,9 @@
 # every key is typed by rl_cli/schema.py. Override anything on the command line: rl-train algo=ddpg seed=3
 defaults:
   - train_schema
-  - noise: gaussian     # before algo: an algorithm that explores by itself (sac) selects noise=none
-  - algo: td3
+  - noise: gaussian     # before algo, as replay: an algorithm may select its own (sac noise=none, td7 LAP)
   - replay: uniform     # prioritized: rows drawn by the priorities an algorithm hands back (td7's LAP)
+  - algo: td3
   - network: mlp
   - env: hopper
   - logger: tensorboard  # trackers beside TensorBoard: logger=wandb | mlflow | many | [wandb,mlflow]

@@ -67,15 +67,19 @@ class EpisodeTracker:
         self.finished_lengths: list[int] = []
         self.episodes = 0
 
-    def step(self, reward: np.ndarray, ended: np.ndarray) -> None:
+    def step(self, reward: np.ndarray, ended: np.ndarray) -> list[tuple[float, int]]:
+        """Add one step's rewards; the (return, length) of each episode that ended with it."""
         self.returns += reward
         self.lengths += 1
+        finished = []
         for i in np.flatnonzero(ended):
-            self.finished_returns.append(float(self.returns[i]))
-            self.finished_lengths.append(int(self.lengths[i]))
+            finished.append((float(self.returns[i]), int(self.lengths[i])))
             self.returns[i] = 0.0
             self.lengths[i] = 0
             self.episodes += 1
+        self.finished_returns.extend(episode_return for episode_return, _ in finished)
+        self.finished_lengths.extend(length for _, length in finished)
+        return finished
 
     def pop(self) -> dict[str, float | None]:
         row: dict[str, float | None] = {"episode_return": None, "episode_length": None}
@@ -133,6 +137,16 @@ def collect_action(c: Components, s: LoopSettings, obs: np.ndarray, step: int) -
         return c.warmup_rng.uniform(-1.0, 1.0, size=shape).astype(np.float32)
     with on_one_thread():  # a row per env: bits that would depend on the thread count, and no gain from threads
         return c.agent.explore(obs, step)
+
+
+def updates_due(c: Components, state: LoopState, finished: list[tuple[float, int]]) -> bool:
+    """update_schedule=episode: whether the updates owed are made at this episode end. The agent hears of every
+    episode that ends once updates are owed (TD7 trains only once it has assessed its policy, over one or more
+    episodes); the others train at every episode end."""
+    if state.update_credit < 1.0:
+        return False
+    due = [c.agent.assess_episode(episode_return, length) for episode_return, length in finished]
+    return any(due)
 
 
 def checkpoint_state(c: Components, s: LoopSettings, state: LoopState) -> dict[str, Any]:
@@ -219,7 +233,7 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
         ended = np.logical_or(terminated, truncated)
         c.buffer.add(state.obs, action, reward, terminated, ended, info.get("final_obs"))
         c.agent.obs_normalizer.update(torch.as_tensor(next_obs))
-        state.episodes.step(reward, ended)
+        finished = state.episodes.step(reward, ended)
         if ended.any():
             c.agent.episode_ended(ended)
         state.obs = next_obs
@@ -228,7 +242,7 @@ def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
 
         if state.step > s.learning_starts and len(c.buffer) >= s.batch_size:
             state.update_credit += s.utd * num_envs
-        if not s.updates_at_episode_end or ended.any():
+        if not s.updates_at_episode_end or (finished and updates_due(c, state, finished)):
             while state.update_credit >= 1.0:
                 batch = c.buffer.sample(s.batch_size)
                 state.averager.add(c.agent.update(batch))

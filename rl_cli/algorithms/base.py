@@ -47,6 +47,11 @@ class Agent(ABC):
         """The envs where mask is True start a new episode (per-episode exploration state resets)."""
         return None
 
+    def assess_episode(self, episode_return: float, length: int) -> bool:
+        """A training episode that ended with updates owed, under update_schedule=episode: True makes them now (the
+        TD3 paper's code), False lets them wait for a later episode end (TD7 assesses a policy over several)."""
+        return True
+
     def exploration_metrics(self, step: int) -> dict[str, float]:
         """Values for the log row at ``step`` that do not come from updates (e.g. a noise scale)."""
         return {}
