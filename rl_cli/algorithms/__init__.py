@@ -15,6 +15,7 @@ from rl_cli.algorithms.spec import AlgorithmSpec, OffPolicyConfig
 MODULES = (
     "rl_cli.algorithms.td3",
     "rl_cli.algorithms.sac",
+    "rl_cli.algorithms.td7",
 )
 
 __all__ = ["MODULES", "AlgorithmSpec", "OffPolicyConfig", "algorithm", "algorithms"]
