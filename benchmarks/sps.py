@@ -1,4 +1,5 @@
-"""Learning-phase env steps/s of rl_cli TD3/DDPG/SAC against Stable-Baselines3, side by side on this machine.
+"""Learning-phase env steps/s of rl_cli TD3/DDPG/SAC against Stable-Baselines3, side by side on this machine
+(and of TD7, which SB3 does not have, beside rl_cli's TD3).
 
 Each measurement runs in a fresh subprocess with the same env, network sizes, batch, update ratio and thread count,
 and the libraries alternate A/B/A/B so that machine noise hits both alike; medians and ratios are printed. It also
@@ -13,6 +14,7 @@ keeps torch's default), then the equal-settings comparison (both at --threads, u
     python benchmarks/sps.py --algos sac --skip-scaling   # SAC beside SB3's SAC only
     python benchmarks/sps.py --skip-bf16    # fp32 only (precision=bf16 is measured at default and 1024-1024 sizes)
     python benchmarks/sps.py --only-wide --skip-sb3   # rl_cli bf16 against fp32 at 1024-1024 only
+    python benchmarks/sps.py --algos td3,td7 --skip-sb3 --skip-scaling   # TD7 beside TD3, fp32 and bf16
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ RL_CLI_DEFAULTS = {"MKL_CBWR": "AUTO,STRICT"}
 
 HERE = Path(__file__).resolve().parent
 ENV_ID = "Hopper-v5"
+SB3_ALGOS = ("td3", "ddpg", "sac")  # TD7 has no SB3 counterpart
 
 
 # ----------------------------------------------------------------------------------------------- workers
@@ -54,6 +57,8 @@ def _worker_rl_cli(args: argparse.Namespace) -> float:
         *([] if shipped else [f"threads={args.threads}"]),
         f"learning_starts={args.warmup}", f"total_steps={args.warmup + args.steps}",
         f"algo.batch_size={args.batch}", f"network.hidden_sizes=[{args.hidden},{args.hidden}]",
+        *([f"algo.{net}_hidden={args.hidden}" for net in ("encoder", "critic", "actor")] if args.algo == "td7"
+          else []),
         f"eval.every={10 * (args.warmup + args.steps)}", "eval.episodes=1", "log.progress=false",
         f"log.every={args.steps // 4}", f"checkpoint.every={10 * (args.warmup + args.steps)}",
         f"compile={str(args.compile).lower()}", f"precision={args.precision}",
@@ -71,9 +76,12 @@ def _worker_rl_cli(args: argparse.Namespace) -> float:
     sps_col = header.index("sps")
     steps_col = header.index("step")
     # rows entirely after the warm-up: the learning phase (eval time is excluded from sps already)
-    values = [float(r.split(",")[sps_col]) for r in rows[1:]
-              if int(r.split(",")[steps_col]) - args.steps // 4 >= args.warmup]
-    return statistics.median(values)
+    learning = [r.split(",") for r in rows[1:] if int(r.split(",")[steps_col]) - args.steps // 4 >= args.warmup]
+    if cfg.update_schedule == "episode":  # updates in bursts at episode ends: a row's rate says little, the phase's
+        time_col = header.index("time_s")
+        first, last = learning[0], learning[-1]
+        return (int(last[steps_col]) - int(first[steps_col])) / (float(last[time_col]) - float(first[time_col]))
+    return statistics.median(float(r[sps_col]) for r in learning)
 
 
 def _worker_sb3(args: argparse.Namespace) -> float:
@@ -186,7 +194,7 @@ def as_shipped(algo: str, params: dict, args: argparse.Namespace, tmp: Path) -> 
     for rep in range(args.reps):
         ours.append(measure("rl_cli", algo=algo, num_envs=1, run_dir=tmp / f"shipped_{algo}_{rep}",
                             precision="fp32", **{**params, "threads": 0})[0])
-        if not args.skip_sb3:
+        if not args.skip_sb3 and algo in SB3_ALGOS:
             theirs.append(measure("sb3", algo=algo, **{**params, "threads": 0})[0])
     line = f"as shipped {algo}: rl_cli {_runs(ours)} steps/s"
     if theirs:
@@ -205,7 +213,7 @@ def compare(algo: str, params: dict, args: argparse.Namespace, tmp: Path, label:
             run_dir = tmp / f"{label.strip()}{algo}_{precision}_{rep}"
             ours[precision].append(measure("rl_cli", algo=algo, num_envs=1, run_dir=run_dir, precision=precision,
                                            **params)[0])
-        if not args.skip_sb3:
+        if not args.skip_sb3 and algo in SB3_ALGOS:
             theirs.append(measure("sb3", algo=algo, **params)[0])
     fp32 = statistics.median(ours["fp32"])
     line = f"{label}{algo}: rl_cli {_runs(ours['fp32'])} steps/s"
@@ -214,7 +222,7 @@ def compare(algo: str, params: dict, args: argparse.Namespace, tmp: Path, label:
     if "bf16" in ours:
         bf16 = statistics.median(ours["bf16"])
         line += f" | rl_cli bf16 {_runs(ours['bf16'])} = {bf16 / fp32:.2f}x fp32"
-    if algo != "sac":  # the floor model counts TD3/DDPG's matrix products
+    if algo in ("td3", "ddpg"):  # the floor model counts TD3/DDPG's matrix products
         for precision in variants:
             floor_s, info = measure("gemm", algo=algo, precision=precision, **params)
             med = statistics.median(ours[precision])

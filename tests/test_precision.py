@@ -34,11 +34,21 @@ def linear_output_dtypes(agent) -> tuple[list[torch.dtype], list[torch.dtype]]:
     """The dtypes of the hidden and of the output linear layers' results during what follows (forward hooks)."""
     hidden: list[torch.dtype] = []
     output: list[torch.dtype] = []
-    for layer in [*agent.actor.hidden, *agent.critic.layers[:-1]]:
+    hidden_layers, output_layers = linear_layers(agent)
+    for layer in hidden_layers:
         layer.register_forward_hook(lambda _m, _i, out: hidden.append(out.dtype))
-    for layer in [agent.actor.out, agent.critic.layers[-1]]:
+    for layer in output_layers:
         layer.register_forward_hook(lambda _m, _i, out: output.append(out.dtype))
     return hidden, output
+
+
+def linear_layers(agent) -> tuple[list[torch.nn.Module], list[torch.nn.Module]]:
+    """The trained networks' hidden linear layers and their output layers (actions, Q-values, embeddings)."""
+    if hasattr(agent, "encoder"):  # TD7: SALE's encoder, actor and critics
+        enc, actor, critic = agent.encoder, agent.actor, agent.critic
+        return ([enc.zs1, enc.zs2, enc.zsa1, enc.zsa2, actor.l0, actor.l1, actor.l2, critic.sa, critic.l1, critic.l2],
+                [enc.zs3, enc.zsa3, actor.l3, critic.out])
+    return [*agent.actor.hidden, *agent.critic.layers[:-1]], [agent.actor.out, agent.critic.layers[-1]]
 
 
 @pytest.mark.parametrize("algo", algo_options())
@@ -52,7 +62,7 @@ def test_update_matmuls_follow_precision_and_everything_else_is_fp32(algo, preci
     assert hidden and set(hidden) == {expected}
     assert output and set(output) == {torch.float32}  # the output layers run in fp32 under bf16 too
     assert all(value.dtype == torch.float32 for value in metrics.values()), metrics
-    for opt in [agent.actor_opt, agent.critic_opt]:
+    for opt in [agent.actor_opt, agent.critic_opt, *([agent.encoder_opt] if hasattr(agent, "encoder_opt") else [])]:
         assert opt.params.dtype == torch.float32 and opt.params.grad.dtype == torch.float32
         state = opt.state_dict()["state"][0]
         assert state["exp_avg"].dtype == torch.float32 and state["exp_avg_sq"].dtype == torch.float32

@@ -176,10 +176,11 @@ class TD7Agent(Agent):
         return self.reward_scale * rew.unsqueeze(-1) + gamma * (1.0 - terminated.unsqueeze(-1)) * q_next
 
     def encoder_loss(self, obs: Tensor, act: Tensor, next_obs: Tensor) -> Tensor:
-        """mean((zsa(zs(s), a) - zs(s'))^2), the next embedding treated as a constant."""
+        """mean((zsa(zs(s), a) - zs(s'))^2), the next embedding treated as a constant. Averaged row by row, then
+        over the batch: one mean over all B * zs_dim elements would be split between threads (other last bits)."""
         with torch.no_grad():
             next_zs = self.encoder.zs(next_obs)
-        return (self.encoder.zsa(self.encoder.zs(obs), act) - next_zs).pow(2).mean()
+        return (self.encoder.zsa(self.encoder.zs(obs), act) - next_zs).pow(2).mean(dim=-1).mean()
 
     def critic_loss(self, obs: Tensor, act: Tensor, zsa: Tensor, zs: Tensor,
                     y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
