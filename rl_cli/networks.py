@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -41,8 +41,28 @@ def in_fp32(layer, *inputs: Tensor) -> Tensor:
         return layer(*(x.float() for x in inputs))
 
 
-def _activation(name: str | Activation):
-    return ACTIVATIONS[Activation(name)]
+# torch splits an elementwise op over more elements than its grain (32768) between threads, and a chunk's unaligned
+# tail takes the scalar path of exp, whose last bits differ from the vectorised one's: ELU over a [2, 256, 256] critic
+# batch gave other gradients at 3 threads than at 1. Applied in pieces below the grain, each runs whole on one thread
+# (pieces start at multiples of the vector width), so the bits are threads=1's at any count.
+PIECE = 16384
+
+
+def in_pieces(fn: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
+    """An elementwise function applied to a large tensor piece by piece, with the same bits at any thread count."""
+
+    def apply(x: Tensor) -> Tensor:
+        if x.numel() <= PIECE:
+            return fn(x)
+        return torch.cat([fn(piece) for piece in x.reshape(-1).split(PIECE)]).view_as(x)
+
+    return apply
+
+
+def hidden_activation(name: str | Activation) -> Callable[[Tensor], Tensor]:
+    """The hidden layers' activation; ReLU is exact on either path and stays in place."""
+    fn = ACTIVATIONS[Activation(name)]
+    return fn if Activation(name) == Activation.relu else in_pieces(fn)
 
 
 class LayerNorm(nn.Module):
@@ -83,7 +103,7 @@ class Actor(nn.Module):
         self.hidden = nn.ModuleList(nn.Linear(i, o) for i, o in itertools.pairwise(sizes))
         self.norms = nn.ModuleList(LayerNorm(o) for o in sizes[1:]) if layer_norm else None
         self.out = nn.Linear(sizes[-1], act_dim)
-        self.act_fn = _activation(activation)
+        self.act_fn = hidden_activation(activation)
 
     def forward(self, obs: Tensor) -> Tensor:
         return torch.tanh(in_fp32(self.out, hidden_features(obs, self.hidden, self.norms, self.act_fn)))
@@ -104,7 +124,7 @@ class GaussianActor(nn.Module):
         self.hidden = nn.ModuleList(nn.Linear(i, o) for i, o in itertools.pairwise(sizes))
         self.norms = nn.ModuleList(LayerNorm(o) for o in sizes[1:]) if layer_norm else None
         self.out = nn.Linear(sizes[-1], 2 * act_dim)
-        self.act_fn = _activation(activation)
+        self.act_fn = hidden_activation(activation)
         self.act_dim = act_dim
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
 
@@ -222,7 +242,7 @@ class CriticEnsemble(nn.Module):
         self.layers = nn.ModuleList(EnsembleLinear(n_critics, i, o) for i, o in itertools.pairwise(sizes))
         self.norms = (nn.ModuleList(EnsembleLayerNorm(n_critics, o) for o in hidden_sizes)
                       if layer_norm else None)
-        self.act_fn = _activation(activation)
+        self.act_fn = hidden_activation(activation)
 
     def forward(self, obs: Tensor, act: Tensor) -> Tensor:
         x = torch.cat([obs, act], dim=-1).expand(self.n_critics, -1, -1)

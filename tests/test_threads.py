@@ -265,3 +265,26 @@ def test_thread_counts_past_what_they_can_mean_are_refused():
     with pytest.raises(ConfigError, match=rf"^threads={most_threads() + 1} is not allowed: must be an integer in "
                                           rf"\[1, {most_threads()}\]"):
         validate(compose_cfg([f"threads={most_threads() + 1}"]))
+
+
+@pytest.mark.parametrize("activation", ["elu", "tanh", "gelu", "silu", "leaky_relu"])
+def test_every_activation_gives_the_same_gradients_at_one_and_three_threads(activation):
+    """A critic batch of [2, 256, 256] is more than torch's elementwise grain: split between 3 threads, a chunk's
+    unaligned tail took the scalar path of exp/erf and gave other last bits (ELU's gradients differed) until the
+    activations ran in pieces (rl_cli/networks.py in_pieces)."""
+    from rl_cli.networks import Actor, CriticEnsemble
+
+    before = torch.get_num_threads()
+    grads = []
+    try:
+        for threads in (1, 3):
+            torch.set_num_threads(threads)
+            torch.manual_seed(0)
+            critic, actor = CriticEnsemble(3, 1, [256, 256], 2, activation), Actor(3, 1, [512, 256], activation)
+            obs = torch.randn(256, 3)
+            (critic(obs, actor(obs)) ** 2).mean().backward()
+            grads.append([p.grad for p in (*critic.parameters(), *actor.parameters())])
+    finally:
+        torch.set_num_threads(before)
+    for one, three in zip(*grads, strict=True):
+        assert torch.equal(one, three)

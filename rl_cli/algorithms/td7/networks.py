@@ -13,36 +13,11 @@ layers (zs, zsa, actions, Q-values) run in fp32 under bf16 autocast, as every ne
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 from torch import Tensor, nn
 
-from rl_cli.networks import ACTIVATIONS, EnsembleLinear, ensemble_linear, in_fp32
+from rl_cli.networks import EnsembleLinear, ensemble_linear, hidden_activation, in_fp32
 from rl_cli.schema import Activation
-
-# torch splits an elementwise op over more elements than its grain (32768) between threads, and a chunk's unaligned
-# tail takes the scalar path of exp, whose last bits differ from the vectorised one's: ELU over a [2, 256, 256] critic
-# batch gave other gradients at 3 threads than at 1. Applied in pieces below the grain, each runs whole on one thread
-# (pieces start at multiples of the vector width), so the bits are threads=1's at any count.
-PIECE = 16384
-
-
-def in_pieces(fn: Callable[[Tensor], Tensor]) -> Callable[[Tensor], Tensor]:
-    """An elementwise function applied to a large tensor piece by piece, with the same bits at any thread count."""
-
-    def apply(x: Tensor) -> Tensor:
-        if x.numel() <= PIECE:
-            return fn(x)
-        return torch.cat([fn(piece) for piece in x.reshape(-1).split(PIECE)]).view_as(x)
-
-    return apply
-
-
-def hidden_activation(name: str | Activation) -> Callable[[Tensor], Tensor]:
-    """The hidden layers' activation; ReLU is exact on either path and stays in place."""
-    fn = ACTIVATIONS[Activation(name)]
-    return fn if Activation(name) == Activation.relu else in_pieces(fn)
 
 
 def avg_l1_norm(x: Tensor, eps: float = 1e-8) -> Tensor:
