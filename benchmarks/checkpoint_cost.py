@@ -17,11 +17,11 @@ from pathlib import Path
 
 import torch
 
+from rl_cli.algorithms.networks import Actor, CriticEnsemble
+from rl_cli.algorithms.normalizer import ObsNormalizer
 from rl_cli.algorithms.td3.agent import TD3Agent
-from rl_cli.buffer import ReplayBuffer
-from rl_cli.checkpoint import Checkpointer, load
-from rl_cli.networks import Actor, CriticEnsemble
-from rl_cli.normalizer import ObsNormalizer
+from rl_cli.replay.buffer import ReplayBuffer
+from rl_cli.rundir.checkpoint import Checkpointer, load
 
 SHAPES = {"Hopper-v5": (11, 3), "Humanoid-v5": (348, 17)}
 

@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import rl_cli.threads  # noqa: F401  (sets rl_cli's thread defaults, MKL_CBWR, in os.environ; the workers inherit them)
+import rl_cli.training.threads  # noqa: F401  (sets rl_cli's thread defaults, MKL_CBWR, in os.environ; the workers inherit them)
 
 N_STEPS = (1, 3)
 
@@ -32,10 +32,10 @@ def worker(args: argparse.Namespace) -> float:
     import torch
     from hydra import compose, initialize_config_dir
 
-    from rl_cli.build import build
-    from rl_cli.loop import train_loop
-    from rl_cli.paths import CONF_DIR
-    from rl_cli.schema import register_schemas
+    from rl_cli.config.paths import CONF_DIR
+    from rl_cli.config.schema import register_schemas
+    from rl_cli.training.build import build
+    from rl_cli.training.loop import train_loop
 
     register_schemas()
     total = args.warmup + args.steps
@@ -70,7 +70,7 @@ def filled_buffer(n: int, rows: int = 100_000) -> object:
     """A Hopper-sized buffer (obs 11, act 3) of ``rows`` rows: 1000-step episodes that end in a time limit."""
     import numpy as np
 
-    from rl_cli.buffer import ReplayBuffer
+    from rl_cli.replay.buffer import ReplayBuffer
 
     rng = np.random.default_rng(0)
     buffer = ReplayBuffer(rows, 11, 3, seed=0, n_step=n, gamma=0.99)
@@ -91,9 +91,9 @@ def inprocess_cost(threads: int, blocks: int = 10, per_block: int = 50) -> dict[
     processes disturb least."""
     import torch
 
+    from rl_cli.algorithms.networks import Actor, CriticEnsemble
+    from rl_cli.algorithms.normalizer import ObsNormalizer
     from rl_cli.algorithms.td3.agent import TD3Agent
-    from rl_cli.networks import Actor, CriticEnsemble
-    from rl_cli.normalizer import ObsNormalizer
 
     torch.set_num_threads(threads)
     buffers = {n: filled_buffer(n) for n in N_STEPS}

@@ -32,7 +32,7 @@ from pathlib import Path
 # is imported only where it runs: importing it sets its defaults, which SB3 as shipped must not get)
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME",
                "MKL_CBWR", "RL_CLI_THREAD_DEFAULTS")
-# what rl_cli sets on import (rl_cli/threads.py DEFAULTS), given to both libraries in the equal-settings runs
+# what rl_cli sets on import (rl_cli/training/threads.py DEFAULTS), given to both libraries in the equal-settings runs
 RL_CLI_DEFAULTS = {"MKL_CBWR": "AUTO,STRICT"}
 
 HERE = Path(__file__).resolve().parent
@@ -45,10 +45,10 @@ def _worker_rl_cli(args: argparse.Namespace) -> float:
     import torch
     from hydra import compose, initialize_config_dir
 
-    from rl_cli.build import build
-    from rl_cli.loop import train_loop
-    from rl_cli.paths import CONF_DIR
-    from rl_cli.schema import register_schemas
+    from rl_cli.config.paths import CONF_DIR
+    from rl_cli.config.schema import register_schemas
+    from rl_cli.training.build import build
+    from rl_cli.training.loop import train_loop
 
     register_schemas()
     shipped = args.threads == 0  # as a user runs it: no threads= at all
@@ -164,7 +164,7 @@ def _worker_gemm_floor(args: argparse.Namespace) -> float:
 
 def _worker_buffer_memory(args: argparse.Namespace) -> float:
     """Resident bytes added by a filled 1M-transition Humanoid-sized (obs 348, act 17) buffer."""
-    from rl_cli.buffer import ReplayBuffer
+    from rl_cli.replay.buffer import ReplayBuffer
 
     def rss() -> int:
         for line in Path("/proc/self/status").read_text().splitlines():
@@ -238,7 +238,7 @@ def measure(kind: str, **kw) -> tuple[float, dict]:
     for key, value in kw.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
     # threads 0: as shipped, no thread variable at all; otherwise both libraries at that count under the variables
-    # rl_cli sets on import (rl_cli/threads.py), so that the settings are equal
+    # rl_cli sets on import (rl_cli/training/threads.py), so that the settings are equal
     env = {k: v for k, v in os.environ.items() if k not in THREAD_VARS}
     if kw.get("threads", 2):
         env.update({"OMP_NUM_THREADS": str(kw.get("threads", 2)), **RL_CLI_DEFAULTS})

@@ -41,9 +41,9 @@ def main() -> None:
 
     from hydra import compose, initialize_config_dir
 
-    from rl_cli.build import build
-    from rl_cli.paths import CONF_DIR
-    from rl_cli.schema import register_schemas
+    from rl_cli.config.paths import CONF_DIR
+    from rl_cli.config.schema import register_schemas
+    from rl_cli.training.build import build
 
     register_schemas()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):

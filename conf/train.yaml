@@ -1,5 +1,5 @@
 # rl-train's root config. Groups pick the algorithm, exploration noise, network and task;
-# every key is typed by rl_cli/schema.py. Override anything on the command line: rl-train algo=ddpg seed=3
+# every key is typed by rl_cli/config/schema.py. Override anything on the command line: rl-train algo=ddpg seed=3
 defaults:
   - train_schema
   - noise: gaussian     # before algo, as replay: an algorithm may select its own (sac noise=none, td7 LAP)
@@ -42,7 +42,7 @@ hydra:
   output_subdir: null       # rl-train writes .hydra/ itself, once the run dir is known to be this run's
   callbacks:
     sweep_index:            # index.csv at the sweep root: job, status, final return, overrides
-      _target_: rl_cli.callbacks.SweepIndex
+      _target_: rl_cli.sweeps.index.SweepIndex
   run:
     dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${algo.name}_${env.name}_seed${seed}
   sweep:

@@ -1,6 +1,6 @@
 """rl_cli: Hydra-configured DDPG, TD3 and SAC experiments on gymnasium/MuJoCo."""
 
-from rl_cli.threads import apply_thread_defaults
+from rl_cli.training.threads import apply_thread_defaults
 
 __version__ = "0.1.0"
 
@@ -13,6 +13,6 @@ def load_policy(path, device: str = "cpu", checkpoint: str = "last"):
 
     Imported here lazily: importing rl_cli must not load torch (the thread defaults above come first).
     """
-    from rl_cli.policy import load_policy as load
+    from rl_cli.deployment.policy import load_policy as load
 
     return load(path, device=device, checkpoint=checkpoint)

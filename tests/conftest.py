@@ -15,16 +15,17 @@ from pathlib import Path
 
 # Two xdist workers run beside each other (and beside whatever else the machine runs), some cases at 2-3 torch
 # threads: OpenMP threads that spin would then starve each other (one 2-thread case here took 466 s for 100
-# steps beside a benchmark job). A sleeping wait policy changes only the speed, never a number (rl_cli/threads.py);
-# set before torch loads, inherited by the CLI subprocesses; a wait policy of your own wins.
+# steps beside a benchmark job). A sleeping wait policy changes only the speed, never a number
+# (rl_cli/training/threads.py); set before torch loads, inherited by the CLI subprocesses; a wait policy of your
+# own wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
-from rl_cli.paths import CONF_DIR
-from rl_cli.schema import register_schemas
+from rl_cli.config.paths import CONF_DIR
+from rl_cli.config.schema import register_schemas
 
 REPO = Path(__file__).resolve().parents[1]
 RL_TRAIN = Path(sys.executable).parent / "rl-train"
@@ -79,8 +80,8 @@ def cli_warnings():
 
 
 def run_in_process(entry: Callable[[], None], prog: str, args: Sequence[str]) -> CliResult:
-    """A console entry point (rl_cli.train.cli, ...) run in this process with argv set: the same code path as the
-    installed command, without a new interpreter and torch import per case. The environment is restored after."""
+    """A console entry point (rl_cli.commands.train.cli, ...) run in this process with argv set: the same code path
+    as the installed command, without a new interpreter and torch import per case. The environment is restored after."""
     saved_argv, saved_env = sys.argv, dict(os.environ)
     os.environ.pop("HYDRA_FULL_ERROR", None)
     os.environ.pop("RL_CLI_FULL_ERROR", None)
@@ -112,9 +113,9 @@ def restore_torch_threads():
 
 @pytest.fixture(autouse=True)
 def forget_signals():
-    """rl_cli.signals remembers the first SIGTERM/SIGINT of its process (a sweep's later jobs must not start):
-    a test that sends one must not stop the in-process runs of the tests after it."""
-    from rl_cli import signals
+    """rl_cli.training.graceful_stop remembers the first SIGTERM/SIGINT of its process (a sweep's later jobs must
+    not start): a test that sends one must not stop the in-process runs of the tests after it."""
+    from rl_cli.training import graceful_stop as signals
 
     signals.reset()
     yield
@@ -123,21 +124,21 @@ def forget_signals():
 
 def train_cli(*args: str) -> CliResult:
     """rl-train's console entry, in this process."""
-    from rl_cli.train import cli
+    from rl_cli.commands.train import cli
 
     return run_in_process(cli, "rl-train", args)
 
 
 def eval_cli(*args: str) -> CliResult:
     """rl-eval's console entry, in this process."""
-    from rl_cli.evaluate import cli
+    from rl_cli.commands.evaluate import cli
 
     return run_in_process(lambda: cli(), "rl-eval", args)
 
 
 def report_cli(*args: str) -> CliResult:
     """rl-report's console entry, in this process."""
-    from rl_cli.report import cli
+    from rl_cli.commands.report import cli
 
     return run_in_process(lambda: cli(), "rl-report", args)
 

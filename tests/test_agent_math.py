@@ -8,11 +8,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from rl_cli.algorithms.networks import Actor, CriticEnsemble, ensemble_linear
+from rl_cli.algorithms.normalizer import ObsNormalizer
+from rl_cli.algorithms.optim import flatten_parameters, soft_update
 from rl_cli.algorithms.td3.agent import TD3Agent
-from rl_cli.buffer import Batch
-from rl_cli.networks import Actor, CriticEnsemble, ensemble_linear
-from rl_cli.normalizer import ObsNormalizer
-from rl_cli.optim import flatten_parameters, soft_update
+from rl_cli.replay.buffer import Batch
 
 OBS, ACT, HIDDEN, B = 3, 2, [5, 4], 6
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.stats import mannwhitneyu
 
-from rl_cli.aggregate import (
+from rl_cli.analysis.aggregate import (
     improvement_ci,
     parse_normalize,
     pooled_iqm,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from rl_cli.train import cli
+from rl_cli.commands.train import cli
 
 from .conftest import REPO, TINY, run_cli, run_in_process
 

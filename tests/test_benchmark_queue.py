@@ -128,7 +128,7 @@ def test_a_job_that_finishes_early_takes_the_next_cell_that_still_fits(bench, mo
     the runs end at once here, so C then fits in the time left and runs once, while D (150 min) never fits; E,
     whose run directory another rl-train holds, and F, a finished local run not yet collected, are skipped by the
     plan and by the jobs."""
-    from rl_cli.rundir import RunDirLock
+    from rl_cli.rundir.directory import RunDirLock
 
     queue = cells(("td3", "ant", 0, 60), ("td3", "ant", 1, 60), ("td3", "ant", 2, 60), ("sac", "ant", 0, 150),
                   ("sac", "hopper", 0, 10), ("sac", "hopper", 1, 10))

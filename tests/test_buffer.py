@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from rl_cli.buffer import ReplayBuffer
-from rl_cli.envs import make_env
+from rl_cli.replay.buffer import ReplayBuffer
+from rl_cli.training.envs import make_env
 
 OBS = 2
 
@@ -136,8 +136,8 @@ def test_empty_buffer_refuses_to_sample():
 
 def test_training_stores_the_true_final_observation_of_a_truncated_episode(tmp_path):
     """Re-simulate the stored actions on a fresh env: every stored (s, s') must be the real dynamics."""
-    from rl_cli.build import build
-    from rl_cli.loop import train_loop
+    from rl_cli.training.build import build
+    from rl_cli.training.loop import train_loop
 
     from .conftest import compose_cfg
 
@@ -175,7 +175,7 @@ def test_training_stores_the_true_final_observation_of_a_truncated_episode(tmp_p
 
 
 def prioritized(capacity: int = 64, steps: int = 30, seed: int = 0):
-    from rl_cli.buffer import PrioritizedReplayBuffer
+    from rl_cli.replay.buffer import PrioritizedReplayBuffer
 
     buffer = PrioritizedReplayBuffer(capacity, OBS, 2, num_envs=1, seed=seed)
     truth = fill(buffer, steps, {0: 7})
@@ -183,7 +183,7 @@ def prioritized(capacity: int = 64, steps: int = 30, seed: int = 0):
 
 
 def test_prioritized_draws_rows_in_proportion_to_their_priorities():
-    from rl_cli.buffer import Priorities
+    from rl_cli.replay.buffer import Priorities
 
     buffer, truth = prioritized()
     rows = torch.nonzero(buffer.sampleable).flatten()
@@ -205,7 +205,7 @@ def test_prioritized_draws_rows_in_proportion_to_their_priorities():
 
 
 def test_prioritized_new_rows_enter_at_the_largest_priority_and_reset_lowers_it():
-    from rl_cli.buffer import Priorities
+    from rl_cli.replay.buffer import Priorities
 
     buffer, _ = prioritized(steps=10)
     assert buffer.max_priority == 1.0 and set(buffer.priority[buffer.sampleable].tolist()) == {1.0}
@@ -219,7 +219,7 @@ def test_prioritized_new_rows_enter_at_the_largest_priority_and_reset_lowers_it(
 
 
 def test_prioritized_state_dict_continues_the_same_draws_and_uniform_keeps_no_priorities():
-    from rl_cli.buffer import Priorities, PrioritizedReplayBuffer
+    from rl_cli.replay.buffer import Priorities, PrioritizedReplayBuffer
 
     buffer, _ = prioritized(steps=40, seed=3)
     batch = buffer.sample(16)

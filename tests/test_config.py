@@ -5,10 +5,10 @@ from __future__ import annotations
 import pytest
 from omegaconf import OmegaConf
 
-from rl_cli.build import build
-from rl_cli.noise import GaussianNoise, NoNoise, OrnsteinUhlenbeckNoise
-from rl_cli.paths import CONF_DIR
-from rl_cli.schema import ConfigError, validate
+from rl_cli.algorithms.noise import GaussianNoise, NoNoise, OrnsteinUhlenbeckNoise
+from rl_cli.config.paths import CONF_DIR
+from rl_cli.config.schema import ConfigError, validate
+from rl_cli.training.build import build
 
 from .conftest import TINY, compose_cfg
 
@@ -146,7 +146,7 @@ def test_sac_defaults_are_the_sac_papers_and_select_no_noise():
 def test_sac_optuna_search_space_composes():
     from hydra import compose, initialize_config_dir
 
-    from rl_cli.paths import CONF_DIR as conf
+    from rl_cli.config.paths import CONF_DIR as conf
 
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(config_name="train", return_hydra_config=True,

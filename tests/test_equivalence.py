@@ -10,10 +10,10 @@ import pytest
 import torch
 from torch import nn
 
+from rl_cli.algorithms.networks import Actor, CriticEnsemble
+from rl_cli.algorithms.normalizer import ObsNormalizer
 from rl_cli.algorithms.td3.agent import TD3Agent
-from rl_cli.buffer import Batch
-from rl_cli.networks import Actor, CriticEnsemble
-from rl_cli.normalizer import ObsNormalizer
+from rl_cli.replay.buffer import Batch
 
 OBS, ACT, HIDDEN, B = 11, 3, [64, 64], 32
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
-from rl_cli.runs import read_run
+from rl_cli.analysis.run_reader import read_run
 
 from .conftest import TINY, eval_cli, run_cli, train_cli
 

@@ -15,10 +15,10 @@ import pytest
 import torch
 
 import rl_cli
-from rl_cli.build import build_policy
-from rl_cli.checkpoint import load_validated
-from rl_cli.envs import make_env
-from rl_cli.policy import rescale_constants
+from rl_cli.deployment.policy import rescale_constants
+from rl_cli.rundir.checkpoint import load_validated
+from rl_cli.training.build import build_policy
+from rl_cli.training.envs import make_env
 
 from .asym_env import HIGH, LOW
 from .conftest import REPO, algo_options, eval_cli, run_cli, run_in_process, train_cli
@@ -36,7 +36,7 @@ RL_EXPORT = Path(sys.executable).parent / "rl-export"
 
 def export_cli(*args: str):
     """rl-export's console entry, in this process; test_rl_export_in_a_real_process runs the installed command."""
-    from rl_cli.export import cli
+    from rl_cli.commands.export import cli
 
     return run_in_process(lambda: cli(), "rl-export", args)
 
@@ -208,7 +208,7 @@ def test_bad_input_is_one_line_and_writes_nothing(runs, tmp_path, monkeypatch):
     assert "'onnxruntime' package" in result.stderr and "pip install 'rl-cli[export]'" in result.stderr
     monkeypatch.delitem(sys.modules, "onnxruntime")
 
-    monkeypatch.setattr("rl_cli.export.TOLERANCE", -1.0)  # the check of the written file fails: nothing stays
+    monkeypatch.setattr("rl_cli.commands.export.TOLERANCE", -1.0)  # the check of the written file fails: nothing stays
     result = export_cli(f"run={run}", "format=torchscript", f"out={tmp_path / 'out' / 'p.pt'}")
     assert result.returncode == 1 and "differs from the policy" in result.stderr
     assert list((tmp_path / "out").iterdir()) == []
@@ -296,7 +296,7 @@ def test_the_policy_network_is_what_act_runs(algo):
     """rl-eval, rl-export and load_policy run ``policy_network`` after the normaliser: the agent's own ``act``."""
     import torch
 
-    from rl_cli.build import build_agent
+    from rl_cli.training.build import build_agent
 
     from .conftest import compose_cfg
 

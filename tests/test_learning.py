@@ -7,9 +7,9 @@ SAC on Pendulum-v1 after 10k steps, checked by hand for seeds 0, 1 and 2 (-110, 
 rl-train algo=sac env=pendulum seed=<s> total_steps=10000 learning_starts=1000 eval.every=10000 eval.episodes=10.
 
 They run in the pytest process (an xdist worker, beside the other tests) with torch's default thread count, which
-since issue 20 changes no number (rl_cli/threads.py); the CPU kind does (AVX2 or AVX-512 kernels give other last
-bits, tests/reference/README.md), so each run is a different draw on another kind of machine and the thresholds
-keep a margin for that.
+since issue 20 changes no number (rl_cli/training/threads.py); the CPU kind does (AVX2 or AVX-512 kernels give
+other last bits, tests/reference/README.md), so each run is a different draw on another kind of machine and the
+thresholds keep a margin for that.
 
 They keep the default 256-256 networks although these runs are about 40% of make test's CPU time: 64-64 networks ran
 2.5-3x faster but learned less reliably within the same budgets (hand-checked on an AMD EPYC, 2026-12-17, seeds 0-2
@@ -24,7 +24,7 @@ import fcntl
 
 import pytest
 
-from rl_cli.train import train
+from rl_cli.commands.train import train
 
 from .conftest import algo_options, compose_cfg
 

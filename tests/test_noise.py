@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rl_cli.noise import GaussianNoise, LinearSchedule, NoNoise, OrnsteinUhlenbeckNoise
+from rl_cli.algorithms.noise import GaussianNoise, LinearSchedule, NoNoise, OrnsteinUhlenbeckNoise
 
 
 def test_gaussian_noise_has_sigma_std_and_zero_mean():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from rl_cli.normalizer import ObsNormalizer
+from rl_cli.algorithms.normalizer import ObsNormalizer
 
 
 def test_running_statistics_match_numpy_over_chunks():

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 
+from rl_cli.algorithms.networks import Actor, CriticEnsemble, GaussianActor
+from rl_cli.algorithms.normalizer import ObsNormalizer
 from rl_cli.algorithms.sac.agent import SACAgent
 from rl_cli.algorithms.td3.agent import TD3Agent
-from rl_cli.buffer import Batch, ReplayBuffer
-from rl_cli.networks import Actor, CriticEnsemble, GaussianActor
-from rl_cli.normalizer import ObsNormalizer
-from rl_cli.report import group_runs
-from rl_cli.runs import find_runs
+from rl_cli.analysis.run_reader import find_runs
+from rl_cli.commands.report import group_runs
+from rl_cli.replay.buffer import Batch, ReplayBuffer
 
 from .conftest import TINY, train_cli
 from .test_agent_math import hand_actor, hand_critic

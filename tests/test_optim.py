@@ -8,8 +8,8 @@ import pytest
 import torch
 from torch import nn
 
-from rl_cli.networks import Actor, CriticEnsemble
-from rl_cli.optim import FlatAdam, flatten_parameters
+from rl_cli.algorithms.networks import Actor, CriticEnsemble
+from rl_cli.algorithms.optim import FlatAdam, flatten_parameters
 
 
 def _loss(module: nn.Module, x: torch.Tensor) -> torch.Tensor:

@@ -30,7 +30,7 @@ def test_wheel_carries_configs_and_runs_outside_the_repo(tmp_path):
     (site_dir / "deps.pth").write_text("\n".join(site.getsitepackages()) + "\n")
     subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "--quiet", "--no-deps", str(wheel)],
                    check=True, capture_output=True, text=True)
-    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import rl_cli.paths as p; print(p.CONF_DIR)"],
+    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import rl_cli.config.paths as p; print(p.CONF_DIR)"],
                            check=True, capture_output=True, text=True, cwd=tmp_path).stdout.strip()
     assert Path(where).is_relative_to(venv)
 

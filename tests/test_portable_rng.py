@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_cli.checkpoint import load, save_atomic
-from rl_cli.rng import STATE_BYTES, device_change_note, load_generator, save_generator, saved_device
+from rl_cli.rundir.checkpoint import load, save_atomic
+from rl_cli.training.rng import STATE_BYTES, device_change_note, load_generator, save_generator, saved_device
 
 from .conftest import algo_options, eval_cli, run_in_process, train_cli
 
@@ -89,7 +89,7 @@ def as_if_trained_on_cuda(source: Path, target: Path) -> Path:
 @pytest.mark.parametrize("algo", [pytest.param(a, marks=() if a == "td3" else pytest.mark.slow) for a in algo_options()
                                   if a != "ddpg"])  # ddpg is a td3 configuration: td3's case covers its code
 def test_a_gpu_checkpoint_evaluates_exports_and_resumes_on_cpu(algo, tmp_path):
-    from rl_cli.export import cli as export_entry
+    from rl_cli.commands.export import cli as export_entry
 
     noise = ["noise=none"] if algo == "sac" else []
     command = [*RUN, f"algo={algo}", *noise]

@@ -6,11 +6,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from rl_cli import build as build_module
 from rl_cli.algorithms.sac.agent import SACAgent
 from rl_cli.algorithms.td3.agent import TD3Agent
-from rl_cli.buffer import Batch
-from rl_cli.build import build_agent
+from rl_cli.replay.buffer import Batch
+from rl_cli.training import build as build_module
+from rl_cli.training.build import build_agent
 
 from .conftest import TINY, algo_options, compose_cfg, train_cli
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_cli.threads import cpu_kind
+from rl_cli.training.threads import cpu_kind
 
 from .conftest import eval_cli, run_cli, train_cli
 

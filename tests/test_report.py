@@ -12,8 +12,9 @@ import pytest
 import yaml
 from scipy.stats import trim_mean
 
-from rl_cli.report import bootstrap_ci, group_runs, iqm, legend_label, report
-from rl_cli.runs import find_runs, write_sweep_index
+from rl_cli.analysis.aggregate import iqm
+from rl_cli.analysis.run_reader import find_runs, write_sweep_index
+from rl_cli.commands.report import bootstrap_ci, group_runs, legend_label, report
 
 from .conftest import report_cli
 

@@ -12,8 +12,8 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from rl_cli.checkpoint import FORMAT, Checkpointer, CheckpointError, load
-from rl_cli.train import train
+from rl_cli.commands.train import train
+from rl_cli.rundir.checkpoint import FORMAT, Checkpointer, CheckpointError, load
 
 from .conftest import RL_TRAIN, TINY, algo_options, compose_cfg, run_cli, train_cli
 
@@ -235,7 +235,7 @@ def test_without_buffer_checkpoints_resume_warns(tmp_path, capsys):
 
 
 def test_graceful_stop_flags_first_signal_and_second_ctrl_c_interrupts():
-    from rl_cli.signals import GracefulStop
+    from rl_cli.training.graceful_stop import GracefulStop
 
     before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN in a background job
     stop = GracefulStop().install()
@@ -250,7 +250,7 @@ def test_graceful_stop_flags_first_signal_and_second_ctrl_c_interrupts():
 
 
 def test_preemption_signal_chains_to_the_handler_installed_before():
-    from rl_cli.signals import GracefulStop
+    from rl_cli.training.graceful_stop import GracefulStop
 
     calls = []
 

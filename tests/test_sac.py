@@ -10,10 +10,10 @@ import torch
 from torch import nn
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
+from rl_cli.algorithms.networks import CriticEnsemble, GaussianActor, squashed_gaussian_log_prob
+from rl_cli.algorithms.normalizer import ObsNormalizer
 from rl_cli.algorithms.sac.agent import SACAgent
-from rl_cli.buffer import Batch
-from rl_cli.networks import CriticEnsemble, GaussianActor, squashed_gaussian_log_prob
-from rl_cli.normalizer import ObsNormalizer
+from rl_cli.replay.buffer import Batch
 
 from .test_equivalence import RefCritic
 

@@ -8,8 +8,8 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from rl_cli.checkpoint import load
-from rl_cli.train import train
+from rl_cli.commands.train import train
+from rl_cli.rundir.checkpoint import load
 
 from .conftest import TINY, compose_cfg, train_cli
 
@@ -64,7 +64,7 @@ def test_algo_noise_smoke_run_leaves_contract_files(algo, noise, tmp_path, capsy
 
 
 def test_checkpoint_restores_the_policy(tmp_path):
-    from rl_cli.build import build_agent
+    from rl_cli.training.build import build_agent
 
     cfg = compose_cfg(TINY)
     train(cfg, run_dir=tmp_path)

@@ -20,10 +20,10 @@ import yaml
 from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 from tensorboard.plugins.hparams import plugin_data_pb2
 
-from rl_cli.launchers import threads_for_job
-from rl_cli.paths import CONF_DIR
-from rl_cli.runs import read_run
-from rl_cli.schema import JOB_DIRNAME_MAX, job_dirname
+from rl_cli.analysis.run_reader import read_run
+from rl_cli.config.paths import CONF_DIR
+from rl_cli.config.schema import JOB_DIRNAME_MAX, job_dirname
+from rl_cli.sweeps.launchers import threads_for_job
 
 from .conftest import RL_TRAIN, TINY, report_cli, run_cli
 
@@ -378,8 +378,8 @@ def test_slurm_preset_turns_into_a_valid_sbatch_script(tmp_path):
     from omegaconf import OmegaConf
     from submitit.slurm.slurm import SlurmExecutor, _convert_mem, _make_sbatch_string
 
-    from rl_cli.paths import CONF_DIR
-    from rl_cli.schema import register_schemas
+    from rl_cli.config.paths import CONF_DIR
+    from rl_cli.config.schema import register_schemas
 
     register_schemas()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):

@@ -12,10 +12,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rl_cli.algorithms.normalizer import ObsNormalizer
 from rl_cli.algorithms.td7.agent import TD7Agent, lap_huber
 from rl_cli.algorithms.td7.networks import Encoder, SALEActor, SALECritics, avg_l1_norm
-from rl_cli.buffer import Batch
-from rl_cli.normalizer import ObsNormalizer
+from rl_cli.replay.buffer import Batch
 
 OBS, ACT, ZS, HIDDEN, B = 6, 2, 8, 16, 12
 

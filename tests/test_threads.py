@@ -1,4 +1,5 @@
-"""Thread counts (rl_cli/threads.py): numbers that do not depend on them, and a default count that follows the load.
+"""Thread counts (rl_cli/training/threads.py): numbers that do not depend on them, and a default count that follows
+the load.
 
 The invariance cases are real runs on Pendulum with 256-256 networks (large enough for MKL to split the matrix
 products between threads): eval.csv's bytes and train.csv's losses must be the same at 1, 2 and 3 threads, with
@@ -18,7 +19,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_cli.threads import (
+from rl_cli.training.threads import (
     DEFAULTS,
     SWITCH,
     ThreadGovernor,
@@ -100,7 +101,7 @@ def test_only_strict_fp32_runs_may_change_their_thread_count():
 
 
 def test_the_users_choice_fixes_the_count(monkeypatch):
-    from rl_cli.build import thread_count_fixed_by
+    from rl_cli.training.build import thread_count_fixed_by
 
     cpu = torch.device("cpu")
     assert thread_count_fixed_by(compose_cfg(["threads=2"]), cpu) == "threads="
@@ -205,8 +206,8 @@ def test_a_resume_at_another_thread_count_continues_the_same_run(tmp_path):
 
 def test_a_run_whose_thread_count_changes_midway_gives_the_same_numbers(tmp_path):
     """A governor scripted to move between 1, 2 and 3 threads on every look (as a changing load would make it)."""
-    from rl_cli.build import build
-    from rl_cli.loop import train_loop
+    from rl_cli.training.build import build
+    from rl_cli.training.loop import train_loop
 
     fixed = run(tmp_path / "fixed", "algo=td3", "threads=2", "network.layer_norm=true", "algo.grad_clip_norm=0.5")
     cfg = compose_cfg([*SHORT, "algo=td3", "network.layer_norm=true", "algo.grad_clip_norm=0.5"])
@@ -258,7 +259,7 @@ def test_the_default_steps_down_while_other_processes_load_the_cores(tmp_path):
 
 def test_thread_counts_past_what_they_can_mean_are_refused():
     """More than twice the cores only waits; past THREADS_MAX MKL's strict mode gave other numbers (issue 43)."""
-    from rl_cli.schema import THREADS_MAX, ConfigError, cores_available, most_threads, validate
+    from rl_cli.config.schema import THREADS_MAX, ConfigError, cores_available, most_threads, validate
 
     assert most_threads() == min(THREADS_MAX, max(4, 2 * cores_available()))
     validate(compose_cfg([f"threads={most_threads()}"]))
@@ -271,8 +272,8 @@ def test_thread_counts_past_what_they_can_mean_are_refused():
 def test_every_activation_gives_the_same_gradients_at_one_and_three_threads(activation):
     """A critic batch of [2, 256, 256] is more than torch's elementwise grain: split between 3 threads, a chunk's
     unaligned tail took the scalar path of exp/erf and gave other last bits (ELU's gradients differed) until the
-    activations ran in pieces (rl_cli/networks.py in_pieces)."""
-    from rl_cli.networks import Actor, CriticEnsemble
+    activations ran in pieces (rl_cli/algorithms/networks.py in_pieces)."""
+    from rl_cli.algorithms.networks import Actor, CriticEnsemble
 
     before = torch.get_num_threads()
     grads = []

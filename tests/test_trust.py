@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_cli.checkpoint import CHECKSUM_KEY, FORMAT, load
-from rl_cli.rundir import LOCK_NAME, RunDirLock, cut_csv
+from rl_cli.rundir.checkpoint import CHECKSUM_KEY, FORMAT, load
+from rl_cli.rundir.directory import LOCK_NAME, RunDirLock, cut_csv
 
 from .conftest import REPO, TINY, compose_cfg, eval_cli, report_cli, train_cli
 
@@ -527,7 +527,7 @@ def test_rl_report_mistakes_are_one_line(finished_run, tmp_path):
 def test_the_buffer_file_holds_only_the_filled_rows(tmp_path):
     import numpy as np
 
-    from rl_cli.buffer import ReplayBuffer
+    from rl_cli.replay.buffer import ReplayBuffer
 
     buffer = ReplayBuffer(200_000, 17, 6)
     sizes = []
@@ -545,8 +545,8 @@ def test_a_noise_is_named_never_given_as_code():
     """Components are built by name (noise.kind): a class path, or a key the option does not have, is refused."""
     from omegaconf import open_dict
 
+    from rl_cli.config.schema import upgrade_saved_config, validate
     from rl_cli.errors import ConfigError
-    from rl_cli.schema import upgrade_saved_config, validate
 
     cfg = compose_cfg(["noise=gaussian"])
     with open_dict(cfg.noise):
@@ -614,7 +614,7 @@ def test_a_damaged_replay_buffer_file_falls_back_too(finished_run, tmp_path):
 
 def test_a_policy_with_non_finite_weights_is_refused_by_rl_eval_as_by_rl_export(finished_run, tmp_path):
     """A checkpoint whose actor is NaN (written whole, with a matching checksum): rl-eval scored it with exit 0."""
-    from rl_cli.checkpoint import save_atomic
+    from rl_cli.rundir.checkpoint import save_atomic
 
     state = load(finished_run / "checkpoints" / "best.pt")
     state.pop("rl_cli_checksum", None)

@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from rl_cli.checkpoint import CHECKSUM_KEY, TIE_KEY, load
-from rl_cli.rundir import damaged_path, repair_csv
+from rl_cli.rundir.checkpoint import CHECKSUM_KEY, TIE_KEY, load
+from rl_cli.rundir.directory import damaged_path, repair_csv
 
 from .conftest import RL_TRAIN, TINY, eval_cli, report_cli, train_cli
 
@@ -246,7 +246,7 @@ def test_rl_report_counts_a_run_reached_twice_once(twice, finished_run, tmp_path
         second.symlink_to(run)
     result = rl_report(str(run), str(second), "--out", str(tmp_path / "report"))
     assert result.returncode == 0, result.stderr
-    from rl_cli.runs import find_runs
+    from rl_cli.analysis.run_reader import find_runs
 
     assert len(find_runs([run, second])) == 1
     assert len(find_runs([run, copy_run(finished_run, tmp_path / "sweep" / "1_seed=1")])) == 2
@@ -441,7 +441,7 @@ def test_a_job_stops_with_a_checkpoint_when_the_sweeps_parent_dies(tmp_path):
 
 
 def test_a_stopped_job_is_a_row_of_its_own_in_the_index(finished_run, tmp_path):
-    from rl_cli.runs import STOP_FILE, sweep_rows
+    from rl_cli.analysis.run_reader import STOP_FILE, sweep_rows
 
     job = copy_run(finished_run, tmp_path / "sweep" / "0_seed0")
     (job / STOP_FILE).write_text("stopped by SIGTERM at step 400; checkpoint: x.pt\n")
@@ -454,7 +454,7 @@ def test_a_stopped_job_is_a_row_of_its_own_in_the_index(finished_run, tmp_path):
 
 
 def test_the_sweep_parents_handler_only_sets_a_flag():
-    from rl_cli import signals
+    from rl_cli.training import graceful_stop as signals
 
     signals.reset()
     stop = signals.GracefulStop().install()
@@ -475,7 +475,8 @@ def test_the_sweep_parents_handler_only_sets_a_flag():
 @pytest.mark.parametrize("delay", [0.15, 0.3, 0.5])
 def test_a_signal_while_rl_train_still_imports_is_one_line(delay, tmp_path):
     """SIGINT 0.1-0.5 s after start came while Python imported hydra: a KeyboardInterrupt traceback from the
-    imports. The entry point (rl_cli/launch.py) notes it from its first line, and the start-up stops with one."""
+    imports. The entry point (rl_cli/commands/launch.py) notes it from its first line, and the start-up stops with
+    one."""
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
     proc = subprocess.Popen([str(RL_TRAIN), *TINY, f"hydra.run.dir={tmp_path / 'run'}"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
@@ -490,7 +491,8 @@ def test_a_signal_while_rl_train_still_imports_is_one_line(delay, tmp_path):
 def test_the_other_commands_stop_after_their_imports_on_a_signal_noted_during_them(capsys):
     """rl-eval, rl-export and rl-report have nothing to save: a signal noted while they imported stops them with one
     line and 128 + its number, before they read anything."""
-    from rl_cli import launch, signals
+    from rl_cli.commands import launch
+    from rl_cli.training import graceful_stop as signals
 
     saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:

@@ -6,10 +6,10 @@ import csv
 
 import pytest
 
-from rl_cli.checkpoint import load
+from rl_cli.commands.train import train
+from rl_cli.config.schema import validate
 from rl_cli.errors import ConfigError
-from rl_cli.schema import validate
-from rl_cli.train import train
+from rl_cli.rundir.checkpoint import load
 
 from .conftest import compose_cfg
 

@@ -12,7 +12,7 @@ import pytest
 import yaml
 from omegaconf import OmegaConf
 
-from rl_cli.schema import job_name_overrides
+from rl_cli.config.schema import job_name_overrides
 
 from .conftest import TINY, train_cli
 
@@ -20,7 +20,7 @@ from .conftest import TINY, train_cli
 # MuJoCo warning: a NaN position makes MuJoCo warn that the simulation is unstable.
 HALFCHEETAH_AND_A_REAL_WARNING = """
 import numpy as np
-from rl_cli.envs import make_env, make_vector_env
+from rl_cli.training.envs import make_env, make_vector_env
 envs = make_vector_env("HalfCheetah-v5", 1)
 env = make_env("HalfCheetah-v5")
 env.reset(seed=0)

@@ -298,7 +298,7 @@ def pending(cells: list[Cell]) -> list[Cell]:
 def to_run(cell: Cell) -> bool:
     """Whether a driver should start the cell: not while a process runs it, and not once its local run has reached
     the last step (it waits for --collect)."""
-    from rl_cli.rundir import RunDirLock
+    from rl_cli.rundir.directory import RunDirLock
 
     return not RunDirLock.held(cell.run_dir) and checkpoint_step(cell.run_dir) < STEPS
 
@@ -351,7 +351,7 @@ def git_commit() -> str:
 
 def host_name() -> str:
     """The machine and its CPU kind: a run's last bits depend on it (tests/reference/README.md)."""
-    from rl_cli.threads import cpu_kind
+    from rl_cli.training.threads import cpu_kind
 
     return f"{platform.node()} ({cpu_kind()})"
 
@@ -495,7 +495,7 @@ def collect_local(cells: list[Cell]) -> list[str]:
     A record is never replaced: a local run that differs from its cell's record (the cell run again, on another
     machine or commit) is named in a warning and left where it is."""
     sys.path.insert(0, str(REPO))
-    from rl_cli.runs import is_run_dir, read_run
+    from rl_cli.analysis.run_reader import is_run_dir, read_run
 
     ledger = read_ledger()
     added = []
@@ -531,8 +531,8 @@ class RecordError(ValueError):
 def record_problem(cell: Cell) -> str | None:
     """What keeps the cell's record from being a whole run (None when it is one, or when there is none)."""
     sys.path.insert(0, str(REPO))
+    from rl_cli.analysis.run_reader import read_eval_csv
     from rl_cli.errors import ConfigError
-    from rl_cli.runs import read_eval_csv
 
     if not cell.record.is_file():
         return None
@@ -552,7 +552,7 @@ def recorded_runs(cells: list[Cell]) -> list:
     that is not a whole run (torn, empty, ending before 300k) is a RecordError: tables built without it would
     quietly drop a seed from a mean."""
     sys.path.insert(0, str(REPO))
-    from rl_cli.runs import RunRecord, read_eval_csv
+    from rl_cli.analysis.run_reader import RunRecord, read_eval_csv
 
     damaged = [problem for cell in cells if (problem := record_problem(cell)) is not None]
     if damaged:
@@ -576,7 +576,7 @@ def fmt_cell(values: list[float], low: float, high: float) -> str:
 def tables(runs: list, cells: list[Cell]) -> tuple[str, str]:
     """The README's matrix (task x algorithm at 300k beside the published figures) and a per-cell detail table."""
     sys.path.insert(0, str(REPO))
-    from rl_cli.report import bootstrap_ci
+    from rl_cli.commands.report import bootstrap_ci
 
     by_cell: dict[tuple[str, str], list] = {}
     for run in runs:
@@ -629,8 +629,8 @@ def like_for_like(runs: list, cells: list[Cell]) -> str:
     and 300k; then the IQM over tasks of returns divided by the paper's 300k figure (rl-report --normalize's
     statistic), and the seed article's "typical" figures apart, since they have no step budget."""
     sys.path.insert(0, str(REPO))
-    from rl_cli import aggregate
-    from rl_cli.report import bootstrap_ci
+    from rl_cli.analysis import aggregate
+    from rl_cli.commands.report import bootstrap_ci
 
     by_cell: dict[tuple[str, str], list] = {}
     for run in runs:
@@ -702,7 +702,7 @@ def collect() -> None:
     if not runs:
         sys.exit("error: nothing recorded yet")
     sys.path.insert(0, str(REPO))
-    from rl_cli.report import write_report
+    from rl_cli.commands.report import write_report
 
     write_report(runs, RESULTS)
     matrix, detail = tables(runs, cells)

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from rl_cli.buffer import Batch, Priorities
-from rl_cli.normalizer import ObsNormalizer
+from rl_cli.algorithms.normalizer import ObsNormalizer
+from rl_cli.replay.buffer import Batch, Priorities
 
 
 class Agent(ABC):

@@ -13,8 +13,8 @@ if TYPE_CHECKING:
     import torch
     from omegaconf import DictConfig
 
+    from rl_cli.algorithms.noise import ExplorationNoise
     from rl_cli.algorithms.sac.agent import SACAgent
-    from rl_cli.noise import ExplorationNoise
 
 
 @dataclass
@@ -46,9 +46,9 @@ def check(cfg: DictConfig) -> None:
 def build(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
           noise: ExplorationNoise | None) -> SACAgent:
     """SAC samples its own policy to explore: ``noise`` (none, checked above) is not used."""
+    from rl_cli.algorithms.networks import CriticEnsemble, GaussianActor
+    from rl_cli.algorithms.normalizer import ObsNormalizer
     from rl_cli.algorithms.sac.agent import SACAgent
-    from rl_cli.networks import CriticEnsemble, GaussianActor
-    from rl_cli.normalizer import ObsNormalizer
 
     net, algo = cfg.network, cfg.algo
     hidden = list(net.hidden_sizes)

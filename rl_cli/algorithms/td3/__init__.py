@@ -12,8 +12,8 @@ if TYPE_CHECKING:
     import torch
     from omegaconf import DictConfig
 
+    from rl_cli.algorithms.noise import ExplorationNoise
     from rl_cli.algorithms.td3.agent import TD3Agent
-    from rl_cli.noise import ExplorationNoise
 
 
 @dataclass
@@ -36,9 +36,9 @@ def check(cfg: DictConfig) -> None:
 
 def build(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
           noise: ExplorationNoise | None) -> TD3Agent:
+    from rl_cli.algorithms.networks import Actor, CriticEnsemble
+    from rl_cli.algorithms.normalizer import ObsNormalizer
     from rl_cli.algorithms.td3.agent import TD3Agent
-    from rl_cli.networks import Actor, CriticEnsemble
-    from rl_cli.normalizer import ObsNormalizer
 
     net, algo = cfg.network, cfg.algo
     hidden = list(net.hidden_sizes)

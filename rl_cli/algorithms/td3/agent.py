@@ -21,13 +21,13 @@ import torch
 from torch import Tensor, nn
 
 from rl_cli.algorithms.base import Agent
-from rl_cli.buffer import Batch
-from rl_cli.networks import Actor, CriticEnsemble
-from rl_cli.noise import ExplorationNoise, NoNoise
-from rl_cli.normalizer import ObsNormalizer
-from rl_cli.optim import FlatAdam, flatten_parameters, soft_update
-from rl_cli.precision import matmul_precision
-from rl_cli.rng import load_generator, save_generator
+from rl_cli.algorithms.networks import Actor, CriticEnsemble
+from rl_cli.algorithms.noise import ExplorationNoise, NoNoise
+from rl_cli.algorithms.normalizer import ObsNormalizer
+from rl_cli.algorithms.optim import FlatAdam, flatten_parameters, soft_update
+from rl_cli.algorithms.precision import matmul_precision
+from rl_cli.replay.buffer import Batch
+from rl_cli.training.rng import load_generator, save_generator
 
 
 class TD3Agent(Agent):

@@ -8,15 +8,15 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from rl_cli.algorithms.spec import AlgorithmSpec, OffPolicyConfig
+from rl_cli.config.schema import Activation
 from rl_cli.errors import ConfigError, require
-from rl_cli.schema import Activation
 
 if TYPE_CHECKING:
     import torch
     from omegaconf import DictConfig
 
+    from rl_cli.algorithms.noise import ExplorationNoise
     from rl_cli.algorithms.td7.agent import TD7Agent
-    from rl_cli.noise import ExplorationNoise
 
 
 @dataclass
@@ -69,9 +69,9 @@ def check(cfg: DictConfig) -> None:
 
 def build(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
           noise: ExplorationNoise | None) -> TD7Agent:
+    from rl_cli.algorithms.normalizer import ObsNormalizer
     from rl_cli.algorithms.td7.agent import TD7Agent
     from rl_cli.algorithms.td7.networks import Encoder, SALEActor, SALECritics
-    from rl_cli.normalizer import ObsNormalizer
 
     algo = cfg.algo
     encoder = Encoder(obs_dim, act_dim, algo.zs_dim, algo.encoder_hidden, algo.encoder_activation)

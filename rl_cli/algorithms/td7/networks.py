@@ -7,8 +7,8 @@ its embeddings, and the policy module that evaluation and export run.
     Q_i(s, a, zsa, zs) = V3 act(V2 act(V1 [AvgL1Norm(V0 [s, a]), zsa, zs]))
 
 with AvgL1Norm(x) = x / max(mean_j |x_j|, 1e-8). The critics are an ensemble (weights with a leading member
-dimension, as rl_cli/networks.py's), each member initialised like independent ``nn.Linear`` layers. The output
-layers (zs, zsa, actions, Q-values) run in fp32 under bf16 autocast, as every network here does.
+dimension, as rl_cli/algorithms/networks.py's), each member initialised like independent ``nn.Linear``
+layers. The output layers (zs, zsa, actions, Q-values) run in fp32 under bf16 autocast, as every network here does.
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from rl_cli.networks import EnsembleLinear, ensemble_linear, hidden_activation, in_fp32
-from rl_cli.schema import Activation
+from rl_cli.algorithms.networks import EnsembleLinear, ensemble_linear, hidden_activation, in_fp32
+from rl_cli.config.schema import Activation
 
 
 def avg_l1_norm(x: Tensor, eps: float = 1e-8) -> Tensor:

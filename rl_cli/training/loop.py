@@ -17,14 +17,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from rl_cli.build import Components, LoopSettings
-from rl_cli.checkpoint import Resumable, restore_rng, rng_state
-from rl_cli.envs import restore_vector_env, vector_env_snapshot
 from rl_cli.errors import CheckpointError, Diverged, first_line
-from rl_cli.evaluation import record_episode, run_episodes
-from rl_cli.logger import hparams_from_config
-from rl_cli.signals import GracefulStop, StopRequested
-from rl_cli.threads import on_one_thread
+from rl_cli.rundir.checkpoint import Resumable, restore_rng, rng_state
+from rl_cli.rundir.logs import hparams_from_config
+from rl_cli.training.build import Components, LoopSettings
+from rl_cli.training.envs import restore_vector_env, vector_env_snapshot
+from rl_cli.training.episodes import record_episode, run_episodes
+from rl_cli.training.graceful_stop import GracefulStop, StopRequested
+from rl_cli.training.threads import on_one_thread
 
 
 def crossed(previous: int, current: int, every: int) -> bool:

@@ -17,9 +17,9 @@ from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from rl_cli import signals
-from rl_cli.runs import FAILURE_FILE, REFUSED_FILE, STOP_FILE, sweep_rows, write_sweep_index
-from rl_cli.sweepstop import SweepWatcher
+from rl_cli.analysis.run_reader import FAILURE_FILE, REFUSED_FILE, STOP_FILE, sweep_rows, write_sweep_index
+from rl_cli.sweeps.stop_sweep import SweepWatcher
+from rl_cli.training import graceful_stop as signals
 
 
 @dataclass
@@ -147,7 +147,7 @@ class SweepIndex(Callback):
             _refresh_index(HydraConfig.get().sweep.dir)
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
-        """This process is the sweep's parent: a signal from now on stops the whole sweep (rl_cli.sweepstop)."""
+        """This process is the sweep's parent: a signal from now on stops the whole sweep (rl_cli.sweeps.stop_sweep)."""
         global _watcher, _started_ns
         close_sweep_watcher()
         _started_ns = mark_sweep_start(Path(str(config.hydra.sweep.dir)))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import signal
 import sys
 
-from rl_cli import signals
+from rl_cli.training import graceful_stop as signals
 
 
 def _stop_if_noted(command: str) -> None:
@@ -27,14 +27,14 @@ def _restore_defaults() -> None:
 
 def train() -> None:
     signals.catch_early()
-    from rl_cli.train import cli
+    from rl_cli.commands.train import cli
 
     cli()
 
 
 def evaluate() -> None:
     signals.catch_early()
-    from rl_cli.evaluate import cli
+    from rl_cli.commands.evaluate import cli
 
     _stop_if_noted("rl-eval")
     _restore_defaults()
@@ -43,7 +43,7 @@ def evaluate() -> None:
 
 def export() -> None:
     signals.catch_early()
-    from rl_cli.export import cli
+    from rl_cli.commands.export import cli
 
     _stop_if_noted("rl-export")
     _restore_defaults()
@@ -52,7 +52,7 @@ def export() -> None:
 
 def report() -> None:
     signals.catch_early()
-    from rl_cli.report import cli
+    from rl_cli.commands.report import cli
 
     _stop_if_noted("rl-report")
     _restore_defaults()

@@ -10,8 +10,8 @@ region, so nothing of it spins) and back up when they go. benchmarks/contention.
 That is only allowed because the thread count no longer changes a number: ``MKL_CBWR=AUTO,STRICT`` (MKL's
 conditional numerical reproducibility), set on import before torch loads MKL, makes every matrix product give the
 same bits at any thread count, and the few reductions whose split depends on the thread count (gradient norms)
-are computed row by row (rl_cli/optim.py). Strict mode does not cover every shape, though: on an AVX2 CPU (AMD
-EPYC, measured) products of 2-10 rows, such as the actor's forward over several envs' observations, gave other bits
+are computed row by row (rl_cli/algorithms/optim.py). Strict mode does not cover every shape, though: on an AVX2 CPU
+(AMD EPYC, measured) products of 2-10 rows, such as the actor's forward over several envs' observations, gave other bits
 at 2 threads than at 1, so acting runs on one thread (``on_one_thread``): it gains nothing from more. The updates'
 batches were invariant on both CPUs measured. tests/test_threads.py checks eval.csv bytes and train.csv losses at 1,
 2 and 3 threads with every switch, and across a change of thread count mid-run.

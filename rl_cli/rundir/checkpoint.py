@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_cli.atomic import temp_beside
+from rl_cli.config.paths import owning_run
 from rl_cli.errors import CheckpointError, WriteError, first_line
-from rl_cli.paths import owning_run
+from rl_cli.rundir.atomic import temp_beside
 
 FORMAT = "rl_cli-checkpoint-1"
 # A digest of everything else in the file, written with it and checked at every load: contents damaged in place

@@ -75,7 +75,8 @@ def normalise(returns: np.ndarray, reference: tuple[float, float]) -> np.ndarray
 
 
 def iqm(scores: np.ndarray, axis: int | None = None) -> np.ndarray | float:
-    """rliable's IQM: the 25% trimmed mean (int(0.25 n) values dropped at each end)."""
+    """rliable's IQM: scipy.stats.trim_mean(x, 0.25), which drops int(0.25 * n) values at each end (none for n < 4,
+    so with 3 seeds it is the plain mean)."""
     from scipy.stats import trim_mean
 
     return trim_mean(np.asarray(scores, dtype=np.float64), 0.25, axis=axis)

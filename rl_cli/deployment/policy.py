@@ -112,9 +112,9 @@ def _last_eval(state: dict[str, Any]) -> tuple[float | None, int | None]:
 
 def policy_from_checkpoint(path: Path, device: str = "cpu") -> Policy:
     """The policy of one checkpoint file, built as rl-eval builds it (same agent, same env spaces)."""
-    from rl_cli.build import build_policy, resolve_device
-    from rl_cli.checkpoint import load_validated
-    from rl_cli.envs import make_env
+    from rl_cli.rundir.checkpoint import load_validated
+    from rl_cli.training.build import build_policy, resolve_device
+    from rl_cli.training.envs import make_env
 
     state = load_validated(path)
     config = state["config"]
@@ -139,7 +139,7 @@ def policy_from_checkpoint(path: Path, device: str = "cpu") -> Policy:
 
 def load_policy(path: str | Path, device: str = "cpu", checkpoint: str = "last") -> Policy:
     """A run directory (its checkpoints/<checkpoint>.pt: last, best or a file) or a .pt file -> its Policy."""
-    from rl_cli.evaluate import resolve_checkpoint
+    from rl_cli.commands.evaluate import resolve_checkpoint
 
     target = Path(path)
     if target.is_dir():

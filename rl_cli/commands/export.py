@@ -24,9 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from rl_cli.atomic import temp_beside
-from rl_cli.errors import ConfigError, WriteError
-from rl_cli.evaluate import (
+from rl_cli.commands.evaluate import (
     _finite_or_none,
     check_out_path,
     checkpoint_name,
@@ -35,6 +33,8 @@ from rl_cli.evaluate import (
     read_small_json,
     resolve_checkpoint,
 )
+from rl_cli.errors import ConfigError, WriteError
+from rl_cli.rundir.atomic import temp_beside
 
 FORMATS = {"onnx": ".onnx", "torchscript": ".pt"}
 # the names that say a format: a file under another format's name would be opened as that format and fail
@@ -160,7 +160,7 @@ def export(args: ExportArgs) -> dict[str, Any]:
     """Write the model file and its JSON (temp files, checked, then renamed); returns the metadata written."""
     import torch
 
-    from rl_cli.policy import policy_from_checkpoint
+    from rl_cli.deployment.policy import policy_from_checkpoint
 
     path, run = resolve_checkpoint(args.run, args.checkpoint)
     policy = policy_from_checkpoint(path, "cpu")

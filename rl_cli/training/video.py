@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rl_cli.atomic import partial_beside
+from rl_cli.rundir.atomic import partial_beside
 
 
 def write_mp4(frames: list[np.ndarray], path: Path, fps: int) -> Path:

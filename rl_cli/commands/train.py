@@ -19,12 +19,18 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from rl_cli import callbacks, signals
-from rl_cli.config_errors import format_config_error, is_config_error, yaml_error_line
+from rl_cli.analysis.run_reader import FAILURE_FILE, REFUSED_FILE, STOP_FILE, write_failure
+from rl_cli.config.messages import format_config_error, is_config_error, yaml_error_line
+from rl_cli.config.paths import CONF_DIR
+from rl_cli.config.schema import (
+    check_resume_compatible,
+    register_schemas,
+    upgrade_composed,
+    upgrade_saved_config,
+    validate,
+)
 from rl_cli.errors import CheckpointError, Diverged, RunDirError, RunDirRefused, WriteError, os_error_line
-from rl_cli.launchers import threads_for_job
-from rl_cli.paths import CONF_DIR
-from rl_cli.rundir import (
+from rl_cli.rundir.directory import (
     LOCK_NAME,
     RunDirLock,
     clean_temp_files,
@@ -32,16 +38,11 @@ from rl_cli.rundir import (
     existing_run_files,
     start_logs_clean,
 )
-from rl_cli.runs import FAILURE_FILE, REFUSED_FILE, STOP_FILE, write_failure
-from rl_cli.schema import (
-    check_resume_compatible,
-    register_schemas,
-    upgrade_composed,
-    upgrade_saved_config,
-    validate,
-)
-from rl_cli.signals import GracefulStop, StopRequested, SweepStopped
-from rl_cli.sweepstop import JobGuard
+from rl_cli.sweeps import index as callbacks
+from rl_cli.sweeps.launchers import threads_for_job
+from rl_cli.sweeps.stop_sweep import JobGuard
+from rl_cli.training import graceful_stop as signals
+from rl_cli.training.graceful_stop import GracefulStop, StopRequested, SweepStopped
 
 register_schemas()
 
@@ -69,9 +70,9 @@ def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
 
 
 def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
-    from rl_cli.build import build, build_checkpointer
-    from rl_cli.checkpoint import resolve_resume
-    from rl_cli.loop import train_loop
+    from rl_cli.rundir.checkpoint import resolve_resume
+    from rl_cli.training.build import build, build_checkpointer
+    from rl_cli.training.loop import train_loop
 
     clean_temp_files(run_dir)
     resumable = resolve_resume(cfg.resume, run_dir, build_checkpointer(cfg, run_dir))

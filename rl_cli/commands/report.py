@@ -8,8 +8,8 @@ Runs are grouped by environment and variant: the algorithm plus any override tha
 group's final returns (each run's last evaluation) with mean, std, IQM (mean of the middle 50%) and the bootstrap
 confidence interval of the mean. IQM is rliable's: scipy.stats.trim_mean(x, 0.25).
 
-Across tasks (rl_cli/aggregate.py): with ``--normalize`` (per-task references), each variant's IQM over all its runs
-and tasks with a stratified bootstrap interval, and the probability of improvement between variants, in
+Across tasks (rl_cli/analysis/aggregate.py): with ``--normalize`` (per-task references), each variant's IQM over
+all its runs and tasks with a stratified bootstrap interval, and the probability of improvement between variants, in
 aggregate.csv and aggregate.png.
 """
 
@@ -27,11 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rl_cli import aggregate
-from rl_cli.atomic import written_whole
+from rl_cli.analysis import aggregate
+from rl_cli.analysis.run_reader import RunRecord, find_runs
 from rl_cli.errors import ConfigError, RunDirError, os_error_line
-from rl_cli.rundir import check_can_write
-from rl_cli.runs import RunRecord, find_runs
+from rl_cli.rundir.atomic import written_whole
+from rl_cli.rundir.directory import check_can_write
 
 # Overrides that never tell variants apart: the seed is what we aggregate over, the env has its own panel.
 # (``algo`` itself is in the label already; ``algo.tau=...`` and the like do make variants.)
@@ -52,14 +52,6 @@ class Group:
     @property
     def finals(self) -> np.ndarray:
         return np.array([r.final_return for r in self.runs], dtype=np.float64)
-
-
-def iqm(values: np.ndarray) -> float:
-    """Interquartile mean exactly as rliable defines it: scipy.stats.trim_mean(x, 0.25), which drops
-    int(0.25 * n) values at each end (none for n < 4, so with 3 seeds it is the plain mean)."""
-    from scipy.stats import trim_mean
-
-    return float(trim_mean(np.asarray(values, dtype=np.float64), 0.25))
 
 
 def bootstrap_ci(values: np.ndarray, confidence: float, resamples: int, seed: int = 0) -> tuple[float, float]:
@@ -139,7 +131,7 @@ def table_rows(groups: list[Group], confidence: float, resamples: int) -> list[d
         steps = [r.last_step for r in group.runs]
         rows.append({"env": group.env, "variant": group.variant, "seeds": len(finals), "steps_min": min(steps),
                      "steps_max": max(steps), "mean": float(finals.mean()),
-                     "std": float(finals.std(ddof=1)) if len(finals) > 1 else 0.0, "iqm": iqm(finals),
+                     "std": float(finals.std(ddof=1)) if len(finals) > 1 else 0.0, "iqm": float(aggregate.iqm(finals)),
                      "ci_low": low, "ci_high": high, "finals": " ".join(f"{v:.1f}" for v in finals)})
     return rows
 

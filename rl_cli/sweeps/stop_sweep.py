@@ -2,9 +2,9 @@
 what is left after a grace period; a job that runs in its own process leaves the terminal's process group (so
 the parent is the one that decides) and stops when the parent dies.
 
-The signal handlers only set a flag (rl_cli.signals); the work happens here, in a watcher thread of the parent and
-a watcher thread of each job. Jobs are found by the lock each holds on its run directory (rl_cli.rundir), which
-names its pid; only the parent's own descendants are signalled. No torch here.
+The signal handlers only set a flag (rl_cli.training.graceful_stop); the work happens here, in a watcher thread of
+the parent and a watcher thread of each job. Jobs are found by the lock each holds on its run directory
+(rl_cli.rundir.directory), which names its pid; only the parent's own descendants are signalled. No torch here.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import threading
 import time
 from pathlib import Path
 
-from rl_cli import signals
-from rl_cli.rundir import LOCK_NAME
+from rl_cli.rundir.directory import LOCK_NAME
+from rl_cli.training import graceful_stop as signals
 
 STOP_MARKER = ".rl_cli.stop"  # in the sweep dir: "the sweep was stopped by signal N"; a job that sees it never starts
 SWEEP_PID_VAR = "RL_CLI_SWEEP_PID"  # the sweep's parent, for its jobs (inherited through every local launcher)

@@ -96,5 +96,5 @@ class NoNoise(ExplorationNoise):
         return np.zeros((self.num_envs, self.act_dim), dtype=np.float32)
 
 
-# noise.kind -> its class (rl_cli/schema.py holds the same names' schemas)
+# noise.kind -> its class (rl_cli/config/schema.py holds the same names' schemas)
 NOISES: dict[str, type[ExplorationNoise]] = {"gaussian": GaussianNoise, "ou": OrnsteinUhlenbeckNoise, "none": NoNoise}

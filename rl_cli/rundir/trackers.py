@@ -2,7 +2,7 @@
 
 The ``logger`` config group selects them (conf/logger/: tensorboard, wandb, mlflow, many). Each package is imported
 only when its tracker is selected, and a missing one is one line naming the pip command, before anything runs. The
-run logger (rl_cli/logger.py) forwards to every tracker what it writes to TensorBoard: the config, the train and
+run logger (rl_cli/rundir/logs.py) forwards to every tracker what it writes to TensorBoard: the config, the train and
 eval scalars, the eval video and, at the end, the final and best return; ``RunLogger.close()`` (called from
 train()'s ``finally``) closes each tracker's run, so the jobs of a sweep never log into one another's runs. A
 sweep's jobs share one W&B group and one MLflow experiment, named after the sweep directory.
@@ -25,8 +25,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from rl_cli.config.schema import flatten
 from rl_cli.errors import ConfigError, first_line
-from rl_cli.schema import flatten
 
 IDS_FILE = "trackers.json"  # tracker run ids, so that a resumed run continues the same tracker runs
 PACKAGES = {"wandb": "wandb", "mlflow": "mlflow"}

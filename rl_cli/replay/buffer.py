@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from rl_cli.rng import load_generator, save_generator
+from rl_cli.training.rng import load_generator, save_generator
 
 
 class Batch(NamedTuple):
@@ -254,5 +254,5 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         self.max_priority = float(state["max_priority"])
 
 
-# replay.kind -> its buffer class (rl_cli/schema.py holds the same names' schemas)
+# replay.kind -> its buffer class (rl_cli/config/schema.py holds the same names' schemas)
 REPLAYS: dict[str, type[ReplayBuffer]] = {"uniform": ReplayBuffer, "prioritized": PrioritizedReplayBuffer}

@@ -23,7 +23,7 @@ def first_signal() -> int | None:
     return _first
 
 
-# A SIGTERM or SIGINT that came while the command's modules were still importing (rl_cli/launch.py)
+# A SIGTERM or SIGINT that came while the command's modules were still importing (rl_cli/commands/launch.py)
 _early: int | None = None
 
 

@@ -14,8 +14,8 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-from rl_cli.atomic import temp_beside
 from rl_cli.errors import ConfigError, first_line
+from rl_cli.rundir.atomic import temp_beside
 
 INDEX_FIELDS = ("job", "status", "last_eval_step", "total_steps", "final_return", "overrides", "dir", "error", "log")
 # A sweep job that failed leaves this file in its directory: the one-line error, then the traceback.

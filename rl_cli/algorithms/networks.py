@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from rl_cli.schema import Activation
+from rl_cli.config.schema import Activation
 
 # In place where autograd allows it: the activation's input (a fresh linear output) is not needed for backward.
 ACTIVATIONS = {

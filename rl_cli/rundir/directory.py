@@ -20,8 +20,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rl_cli.atomic import writer_alive
 from rl_cli.errors import RunDirError, RunDirRefused
+from rl_cli.rundir.atomic import writer_alive
 
 LOCK_NAME = ".rl_cli.lock"
 LOG_FILES = ("train.csv", "eval.csv")

@@ -22,10 +22,10 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-from rl_cli.atomic import partial_beside
-from rl_cli.config_errors import format_config_error, is_config_error
+from rl_cli.config.messages import format_config_error, is_config_error
+from rl_cli.config.paths import owning_run
 from rl_cli.errors import CheckpointError, ConfigError, WriteError, os_error_line
-from rl_cli.paths import owning_run
+from rl_cli.rundir.atomic import partial_beside
 
 
 @dataclass
@@ -84,7 +84,7 @@ def check_out_path(out: Path, is_ours: Callable[[Path], bool], what: str) -> Non
     """out= must name a file that can be written: not a directory, under a directory (made if missing), and not
     someone else's file. It may replace only what this command wrote there before, so a run's eval.csv or a
     checkpoint named by mistake is never overwritten."""
-    from rl_cli.rundir import check_can_write
+    from rl_cli.rundir.directory import check_can_write
 
     if out.is_dir():
         raise ConfigError(f"out={out} is a directory: give a file name, e.g. out={out / 'scores.json'}")
@@ -164,11 +164,11 @@ def resolve_checkpoint(run_arg: str | None, checkpoint: str) -> tuple[Path, Path
 
 def evaluate(args: EvalArgs) -> dict[str, Any]:
     """Run the episodes (and the video) and write the JSON; returns what was written."""
-    from rl_cli.build import build_policy
-    from rl_cli.checkpoint import load_validated
-    from rl_cli.envs import make_env, make_render_env
-    from rl_cli.evaluation import record_episode, run_episodes
-    from rl_cli.video import write_mp4
+    from rl_cli.rundir.checkpoint import load_validated
+    from rl_cli.training.build import build_policy
+    from rl_cli.training.envs import make_env, make_render_env
+    from rl_cli.training.episodes import record_episode, run_episodes
+    from rl_cli.training.video import write_mp4
 
     path, run = checkpoint_path(args)
     state = load_validated(path)

@@ -17,17 +17,17 @@ from omegaconf import DictConfig, OmegaConf
 
 from rl_cli.algorithms import agent_name, algorithm, algorithms
 from rl_cli.algorithms.base import Agent
-from rl_cli.buffer import REPLAYS, ReplayBuffer
-from rl_cli.checkpoint import Checkpointer, Resumable
-from rl_cli.envs import make_env, make_render_env, make_vector_env, probe_env
+from rl_cli.algorithms.noise import NOISES, ExplorationNoise
+from rl_cli.algorithms.precision import has_native_bf16
+from rl_cli.config.schema import upgrade_saved_config
 from rl_cli.errors import CheckpointError, ConfigError, first_line
-from rl_cli.logger import RunLogger
-from rl_cli.noise import NOISES, ExplorationNoise
-from rl_cli.precision import has_native_bf16
-from rl_cli.rng import device_change_note
-from rl_cli.schema import upgrade_saved_config
-from rl_cli.threads import ThreadGovernor, counts_invariant, torch_default_threads, user_fixed_count
-from rl_cli.trackers import TrackerSet, make_trackers
+from rl_cli.replay.buffer import REPLAYS, ReplayBuffer
+from rl_cli.rundir.checkpoint import Checkpointer, Resumable
+from rl_cli.rundir.logs import RunLogger
+from rl_cli.rundir.trackers import TrackerSet, make_trackers
+from rl_cli.training.envs import make_env, make_render_env, make_vector_env, probe_env
+from rl_cli.training.rng import device_change_note
+from rl_cli.training.threads import ThreadGovernor, counts_invariant, torch_default_threads, user_fixed_count
 
 
 @dataclass

@@ -46,7 +46,8 @@ class UpdateSchedule(str, Enum):
 
 
 class Precision(str, Enum):
-    """fp32 everywhere (the faithful default), or bf16 matrix products in the updates (rl_cli/precision.py)."""
+    """fp32 everywhere (the faithful default), or bf16 matrix products in the updates
+    (rl_cli/algorithms/precision.py)."""
 
     fp32 = "fp32"
     bf16 = "bf16"
@@ -90,7 +91,7 @@ class NoNoiseConfig:
     sigma: float = 0.0
 
 
-# noise.kind -> its schema (the builder maps the same names to rl_cli/noise.py's classes)
+# noise.kind -> its schema (the builder maps the same names to rl_cli/algorithms/noise.py's classes)
 NOISE_SCHEMAS = {"gaussian": GaussianNoiseConfig, "ou": OUNoiseConfig, "none": NoNoiseConfig}
 # how older saved configs named a noise: its class path (noise._target_)
 NOISE_ALIASES = {"rl_cli.noise.GaussianNoise": "gaussian", "rl_cli.noise.OrnsteinUhlenbeckNoise": "ou",
@@ -107,7 +108,7 @@ class PrioritizedReplayConfig:
     kind: str = "prioritized"
 
 
-# replay.kind -> its schema (the builder maps the same names to rl_cli/buffer.py's classes)
+# replay.kind -> its schema (the builder maps the same names to rl_cli/replay/buffer.py's classes)
 REPLAY_SCHEMAS = {"uniform": UniformReplayConfig, "prioritized": PrioritizedReplayConfig}
 
 

@@ -19,10 +19,10 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as hparams_summaries
 from tqdm import tqdm
 
-from rl_cli.rundir import repair_csv
-from rl_cli.schema import flatten
-from rl_cli.trackers import TrackerSet
-from rl_cli.video import gif_bytes
+from rl_cli.config.schema import flatten
+from rl_cli.rundir.directory import repair_csv
+from rl_cli.rundir.trackers import TrackerSet
+from rl_cli.training.video import gif_bytes
 
 # train.csv: these columns, then the agent's own metrics (Agent.METRICS, in its order), then the timings
 TRAIN_HEAD = ("step", "updates", "episodes", "episode_return", "episode_length")

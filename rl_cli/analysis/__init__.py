@@ -1,0 +1,1 @@
+"""Reading runs back and aggregating them: run directories, bootstrap intervals, IQM (rliable's aggregate)."""

@@ -1,0 +1,1 @@
+"""The console commands: rl-train, rl-eval, rl-export, rl-report, and their entry points (launch.py)."""

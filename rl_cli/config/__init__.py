@@ -1,0 +1,1 @@
+"""The config: typed schemas and value checks, one-line config errors, where the YAML lives."""

@@ -1,0 +1,1 @@
+"""A trained policy outside rl_cli: one module from a checkpoint (load_policy)."""
