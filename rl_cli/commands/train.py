@@ -1,7 +1,10 @@
 """rl-train: compose the config, validate it, build the components, run the loop, return the final eval return.
 
-Order matters for trust: the config is validated before torch loads (fast answers), the run directory is locked
-and checked before anything in it is written, and every resume check happens before a log is copied or cut.
+A run's start reads one way, each step in one place: validate the config (before torch loads: fast answers), lock
+the run directory, resolve what to run (``resolve_start``: the resume source and its compatibility, every refusal),
+build the components (``training/build.py``, in memory), load their state (``training/loop.py`` ``start_state``: a
+checkpoint that does not fit is refused here), take the run directory (``_take_run_dir``: its config and logs are
+written only now), run the loop.
 """
 
 from __future__ import annotations
@@ -12,7 +15,9 @@ import os
 import signal
 import sys
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
@@ -44,6 +49,9 @@ from rl_cli.sweeps.stop_sweep import JobGuard
 from rl_cli.training import graceful_stop as signals
 from rl_cli.training.graceful_stop import GracefulStop, StopRequested, SweepStopped
 
+if TYPE_CHECKING:
+    from rl_cli.rundir.checkpoint import Resumable
+
 register_schemas()
 
 # Whether the user asked for tracebacks. rl-train itself sets HYDRA_FULL_ERROR=1 (so errors reach it instead of
@@ -69,15 +77,52 @@ def train(cfg: DictConfig, run_dir: Path | None = None) -> float:
         lock.release()
 
 
+@dataclass
+class RunStart:
+    """What a run starts from, decided before anything is built or written."""
+
+    resumable: Resumable | None  # the checkpoint it continues, None for a fresh start
+    existing: list[str]  # the run files already in its directory
+    other_source: bool  # the checkpoint is another run's, or kept outside any run's checkpoints/ folder
+
+
 def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
+    """A run's start, step by step: what to run, the components, their state, the run directory, the loop."""
+    from rl_cli.training.build import build
+    from rl_cli.training.loop import start_state, train_loop
+
+    start = resolve_start(cfg, run_dir)
+    # in memory only: an env, kwargs or buffer size that fails here leaves the run directory as it was
+    components, settings = build(cfg, run_dir, None if start.resumable is None else start.resumable.step)
+    try:
+        state = start_state(components, settings, start.resumable)  # a checkpoint that does not fit: refused here
+        _stop_if_signalled()  # a signal during start-up: stop before the first write
+    except BaseException:
+        components.close()
+        raise
+    _take_run_dir(cfg, run_dir, start)
+    stop = GracefulStop().install()
+    try:
+        final_return = train_loop(components, settings, state, stop)
+    finally:
+        stop.uninstall()
+        components.close()
+    print(f"TensorBoard logs: {run_dir / 'tb'}  (view: tensorboard --logdir {run_dir / 'tb'})")
+    print(f"CSV logs: {run_dir / 'train.csv'}, {run_dir / 'eval.csv'}")
+    print(f"checkpoints: {run_dir / 'checkpoints'}")
+    print(f"final eval return: {final_return}", flush=True)
+    return final_return if math.isfinite(final_return) else float("-inf")
+
+
+def resolve_start(cfg: DictConfig, run_dir: Path) -> RunStart:
+    """The checkpoint to continue (resume=), checked against this config and this run directory, and the thread
+    count a sweep job may use; every refusal of a start happens here, before anything is built."""
     from rl_cli.rundir.checkpoint import resolve_resume
-    from rl_cli.training.build import build, build_checkpointer
-    from rl_cli.training.loop import train_loop
+    from rl_cli.training.build import build_checkpointer
 
     clean_temp_files(run_dir)
     resumable = resolve_resume(cfg.resume, run_dir, build_checkpointer(cfg, run_dir))
     existing = existing_run_files(run_dir)
-    # a checkpoint of another run, or one kept outside any run's checkpoints/ folder (no logs come with it)
     other_source = resumable is not None and (resumable.source_run is None
                                               or resumable.source_run.resolve() != run_dir.resolve())
     if resumable is not None:
@@ -85,35 +130,33 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
                                 OmegaConf.to_container(cfg, resolve=True, enum_to_str=True))
         if other_source and existing:
             raise RunDirRefused(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): continue "
-                              f"{resumable.source_run or resumable.path} into a new hydra.run.dir, or pass "
-                              "resume=auto to continue the run that is there")
+                                f"{resumable.source_run or resumable.path} into a new hydra.run.dir, or pass "
+                                "resume=auto to continue the run that is there")
     elif existing and cfg.resume != "auto":
         raise RunDirRefused(f"hydra.run.dir={run_dir} already holds a run ({', '.join(existing)}): pass resume=auto "
-                          "to continue it, or give another hydra.run.dir")
+                            "to continue it, or give another hydra.run.dir")
     if cfg.threads is None:
         threads, why = threads_for_job(_sweep_launcher())
         if threads is not None:
             cfg.threads = threads
             print(f"torch threads: {threads} ({why})", flush=True)
-    # in memory only: an env, kwargs or buffer size that fails here leaves the run directory as it was
-    components, settings = build(cfg, run_dir, resumable)
-    try:
-        _stop_if_signalled()  # a signal during start-up: stop before the first write
-    except StopRequested:
-        components.close()
-        raise
-    # every check has passed: from here on the run directory is this run's to write
+    return RunStart(resumable, existing, other_source)
+
+
+def _take_run_dir(cfg: DictConfig, run_dir: Path, start: RunStart) -> None:
+    """Every check has passed: from here on the run directory is this run's to write (its config, its logs)."""
+    resumable = start.resumable
     _save_hydra_files(cfg, run_dir)
     for record in (FAILURE_FILE, REFUSED_FILE, STOP_FILE):  # an earlier attempt's, in a sweep job's directory
         (run_dir / record).unlink(missing_ok=True)
-    if resumable is None and existing:
+    if resumable is None and start.existing:
         print(f"resume=auto: no checkpoint in {run_dir / 'checkpoints'}: starting from step 0, and its old logs "
-              f"({', '.join(existing)}) start clean", flush=True)
+              f"({', '.join(start.existing)}) start clean", flush=True)
         start_logs_clean(run_dir)
     if resumable is not None:
-        if other_source and resumable.source_run is not None:
+        if start.other_source and resumable.source_run is not None:
             copy_logs(resumable.source_run, run_dir)
-        elif other_source:
+        elif start.other_source:
             print(f"{resumable.path} is not in a run's checkpoints/ folder, so no logs come with it: this run's "
                   f"logs start at step {resumable.step}", flush=True)
         print(f"resuming from {resumable.path} at step {resumable.step}", flush=True)
@@ -126,17 +169,6 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
     if cfg.total_steps <= cfg.learning_starts:
         print(f"warning: total_steps={cfg.total_steps} <= learning_starts={cfg.learning_starts}: no update happens; "
               "the final eval return is that of the untrained policy", file=sys.stderr)
-    stop = GracefulStop().install()
-    try:
-        final_return = train_loop(components, settings, resumable, stop)
-    finally:
-        stop.uninstall()
-        components.close()
-    print(f"TensorBoard logs: {run_dir / 'tb'}  (view: tensorboard --logdir {run_dir / 'tb'})")
-    print(f"CSV logs: {run_dir / 'train.csv'}, {run_dir / 'eval.csv'}")
-    print(f"checkpoints: {run_dir / 'checkpoints'}")
-    print(f"final eval return: {final_return}", flush=True)
-    return final_return if math.isfinite(final_return) else float("-inf")
 
 
 def _stop_if_signalled() -> None:

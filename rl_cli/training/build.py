@@ -22,11 +22,10 @@ from rl_cli.algorithms.precision import has_native_bf16
 from rl_cli.config.schema import upgrade_saved_config
 from rl_cli.errors import CheckpointError, ConfigError, first_line
 from rl_cli.replay.buffer import REPLAYS, ReplayBuffer
-from rl_cli.rundir.checkpoint import Checkpointer, Resumable
+from rl_cli.rundir.checkpoint import Checkpointer
 from rl_cli.rundir.logs import RunLogger
 from rl_cli.rundir.trackers import TrackerSet, make_trackers
 from rl_cli.training.envs import make_env, make_render_env, make_vector_env, probe_env
-from rl_cli.training.rng import device_change_note
 from rl_cli.training.threads import ThreadGovernor, counts_invariant, torch_default_threads, user_fixed_count
 
 
@@ -184,11 +183,11 @@ def build_checkpointer(cfg: DictConfig, run_dir: Path) -> Checkpointer:
     return Checkpointer(run_dir, keep=cfg.checkpoint.keep, replay_buffer=cfg.checkpoint.replay_buffer)
 
 
-def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tuple[Components, LoopSettings]:
-    """Seed, then build envs, agent, buffer, noise, logger and checkpointer for one run (nothing touches disk).
+def build(cfg: DictConfig, run_dir: Path, resume_step: int | None = None) -> tuple[Components, LoopSettings]:
+    """Seed, then build envs, agent, buffer, noise, logger and checkpointer for one run (nothing touches disk;
+    their state is a fresh run's until the loop's ``start_state`` loads a checkpoint into them).
 
-    ``resume``: the checkpoint the run continues; its agent is checked against the built one here, before any
-    log is cut, and the logs continue from its step instead of starting empty.
+    ``resume_step``: the step of the checkpoint the run continues, where its logs continue instead of starting empty.
     """
     device = resolve_device(cfg.device)
     threads = build_thread_governor(cfg, device)
@@ -208,10 +207,6 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     act_dim = int(np.prod(envs.single_action_space.shape))
     noise = build_noise(cfg.noise, num_envs=env_cfg.num_envs, act_dim=act_dim, seed=cfg.seed + 3)
     agent = build_agent(cfg, obs_dim, act_dim, device, noise)
-    if resume is not None:
-        load_agent_state(agent, resume.state["agent"], resume.path)
-        if (note := device_change_note(resume.state["agent"]["generator"], device)) is not None:
-            print(note, file=sys.stderr)
     replay = REPLAYS[cfg.replay.kind]
     check_buffer_fits(replay, cfg.algo.buffer_size, obs_dim, act_dim)
     buffer = replay(cfg.algo.buffer_size, obs_dim, act_dim, env_cfg.num_envs, device, seed=cfg.seed + 2,
@@ -219,7 +214,7 @@ def build(cfg: DictConfig, run_dir: Path, resume: Resumable | None = None) -> tu
     components = Components(
         envs=envs, eval_env=eval_env, agent=agent, buffer=buffer,
         warmup_rng=np.random.default_rng(cfg.seed + 4),
-        logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress, None if resume is None else resume.step,
+        logger=RunLogger(run_dir, cfg.total_steps, cfg.log.progress, resume_step,
                          metrics=type(agent).METRICS, trackers=trackers),
         checkpointer=build_checkpointer(cfg, run_dir),
         threads=threads,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -20,10 +21,11 @@ from torch import Tensor
 from rl_cli.errors import CheckpointError, Diverged, first_line
 from rl_cli.rundir.checkpoint import Resumable, restore_rng, rng_state
 from rl_cli.rundir.logs import hparams_from_config
-from rl_cli.training.build import Components, LoopSettings
+from rl_cli.training.build import Components, LoopSettings, load_agent_state
 from rl_cli.training.envs import restore_vector_env, vector_env_snapshot
 from rl_cli.training.episodes import record_episode, run_episodes
 from rl_cli.training.graceful_stop import GracefulStop, StopRequested
+from rl_cli.training.rng import device_change_note
 from rl_cli.training.threads import on_one_thread
 
 
@@ -114,6 +116,7 @@ class LoopState:
     best_return: float = -math.inf
     last_eval_step: int = -1
     final_return: float = math.nan
+    resumed: bool = False  # continued from a checkpoint (not saved: a property of this process's start)
 
     def state_dict(self) -> dict[str, Any]:
         return {"obs": torch.from_numpy(np.array(self.obs)), "episodes": self.episodes.state_dict(),
@@ -158,11 +161,27 @@ def checkpoint_state(c: Components, s: LoopSettings, state: LoopState) -> dict[s
                          "best_return": state.best_return}}
 
 
+def start_state(c: Components, s: LoopSettings, resume: Resumable | None = None) -> LoopState:
+    """The state the loop starts from: a fresh run's (envs reset with the seed), or every part of the checkpoint
+    loaded into the built components. A checkpoint that does not fit this run is a CheckpointError naming the file,
+    raised before anything is written."""
+    obs, _ = c.envs.reset(seed=s.seed)
+    state = LoopState(obs=obs, episodes=EpisodeTracker(c.envs.num_envs))
+    if resume is None:
+        c.agent.obs_normalizer.update(torch.as_tensor(obs))
+        return state
+    load_agent_state(c.agent, resume.state["agent"], resume.path)
+    if (note := device_change_note(resume.state["agent"]["generator"], c.agent.device)) is not None:
+        print(note, file=sys.stderr)
+    restore(c, state, resume)
+    state.resumed = True
+    return state
+
+
 def restore(c: Components, state: LoopState, resumable: Resumable) -> None:
-    """Load every part of the checkpoint; one that does not fit this run is a CheckpointError naming the file."""
+    """Load the rest of the checkpoint (the agent's weights are in): exploration, RNGs, envs, buffer, counters."""
     ckpt = resumable.state
     try:
-        c.agent.load_state_dict(ckpt["agent"])
         c.agent.load_exploration_state_dict(ckpt["noise"])
         c.warmup_rng.bit_generator.state = ckpt["warmup_rng"]
         restore_vector_env(c.envs, ckpt["envs"])
@@ -181,19 +200,16 @@ def _all_finite(c: Components) -> bool:
     return bool(torch.isfinite(torch.stack(norms)).all())
 
 
-def train_loop(c: Components, s: LoopSettings, resume: Resumable | None = None,
+def train_loop(c: Components, s: LoopSettings, state: LoopState | None = None,
                stop: GracefulStop | None = None) -> float:
-    """Run to s.total_steps env steps and return the final deterministic eval return mean."""
+    """Run from ``state`` (``start_state``'s; a fresh start when None) to s.total_steps env steps and return the
+    final deterministic eval return mean."""
     num_envs = c.envs.num_envs
-    obs, _ = c.envs.reset(seed=s.seed)
-    state = LoopState(obs=obs, episodes=EpisodeTracker(num_envs))
-    if resume is not None:
-        restore(c, state, resume)
-    else:
-        c.agent.obs_normalizer.update(torch.as_tensor(obs))
+    if state is None:
+        state = start_state(c, s)
     c.logger.open()
     # log repair (issue 21): an eval row lost at the checkpoint's own step is recomputed; it depends only on the policy
-    if resume is not None and state.last_eval_step == state.step and c.logger.eval_rows_end not in (None, state.step):
+    if state.resumed and state.last_eval_step == state.step and c.logger.eval_rows_end not in (None, state.step):
         lost = run_episodes(c.agent, c.eval_env, s.eval_episodes, s.eval_seed)
         c.logger.restore_eval(lost.row(state.step, state.episodes.episodes))
     started = log_clock = time.perf_counter()
