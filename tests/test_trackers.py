@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import TINY, compose_cfg, train_cli
+from .conftest import TINY, compose_cfg, run_cli, train_cli
 
 wandb_pb2 = pytest.importorskip("wandb.proto.wandb_internal_pb2")
 mlflow_client = pytest.importorskip("mlflow.tracking")
@@ -195,3 +195,47 @@ def test_a_resumed_run_continues_its_mlflow_run(tmp_path):
     assert json.loads((run_dir / "trackers.json").read_text()) == {"mlflow": run.info.run_id}
     history = client.get_metric_history(run.info.run_id, "eval/return_mean")
     assert [m.step for m in history] == [200, 400, 600] and run.info.status == "FINISHED"
+
+
+@pytest.mark.slow
+def test_an_unreachable_mlflow_server_is_one_line_quickly_and_leaves_the_run_dir_as_it_was(tmp_path):
+    """A server that is not there: MLflow's client retried for over four minutes, and .hydra/, the CSVs and tb/ were
+    left, so the fixed rerun was refused. Now one try, one line, exit 2, and the fixed rerun goes ahead."""
+    run_dir = tmp_path / "run"
+    args = [*TINY, f"hydra.run.dir={run_dir}"]
+    started = time.monotonic()
+    bad = train_cli(*args, "logger=mlflow", "logger.mlflow.tracking_uri=http://127.0.0.1:9")  # nothing listens
+    assert time.monotonic() - started < 120, "the start waited for retries"
+    assert bad.returncode == 2, bad.stderr[-2000:]
+    lines = bad.stderr.strip().splitlines()
+    assert lines[-1].startswith("error: logger.mlflow.tracking_uri='http://127.0.0.1:9': could not start a run")
+    assert not any((run_dir / name).exists() for name in (".hydra", "train.csv", "eval.csv", "tb", "checkpoints"))
+    fixed = train_cli(*args, "logger=mlflow", f"logger.mlflow.tracking_uri=file:{tmp_path / 'mlruns'}")
+    assert fixed.returncode == 0, fixed.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_a_bad_wandb_mode_in_the_environment_leaves_the_run_dir_as_it_was(tmp_path):
+    """Two processes, as a user runs them (wandb keeps the first settings it read for the life of a process)."""
+    run_dir = tmp_path / "run"
+    args = [*TINY, "logger=wandb", f"hydra.run.dir={run_dir}"]
+    bad = run_cli(args, cwd=tmp_path, env={"WANDB_MODE": "sometimes"})
+    assert bad.returncode == 2, bad.stderr[-2000:]
+    assert bad.stderr.strip().splitlines()[-1].startswith("error: logger.wandb: could not start a run")
+    assert not any((run_dir / name).exists() for name in (".hydra", "train.csv", "eval.csv", "tb", "checkpoints"))
+    fixed = run_cli(args, cwd=tmp_path, env={"WANDB_MODE": "offline"})
+    assert fixed.returncode == 0, fixed.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_mlflow_tracking_uri_in_the_environment_is_taken_like_the_config_key(tmp_path, monkeypatch):
+    """MLflow's own MLFLOW_TRACKING_URI (what tracking_uri: null documents) with a file: store was refused ("the
+    filesystem tracking backend ... is in maintenance mode") where the same URI as the config key worked."""
+    uri = f"file:{tmp_path / 'mlruns'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    result = train_cli(*TINY, "logger=mlflow", f"hydra.run.dir={tmp_path / 'run'}")
+    assert result.returncode == 0, result.stderr[-2000:]
+    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    (run,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
+    assert [m.step for m in client.get_metric_history(run.info.run_id, "eval/return_mean")] == [200, 400]

@@ -96,6 +96,7 @@ def _train_locked(cfg: DictConfig, run_dir: Path) -> float:
     components, settings = build(cfg, run_dir, None if start.resumable is None else start.resumable.step)
     try:
         state = start_state(components, settings, start.resumable)  # a checkpoint that does not fit: refused here
+        components.logger.start_trackers()  # one that cannot start is refused here too, with nothing written
         _stop_if_signalled()  # a signal during start-up: stop before the first write
     except BaseException:
         components.close()

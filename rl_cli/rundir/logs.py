@@ -142,6 +142,7 @@ class RunLogger:
         self.trackers = trackers or TrackerSet([])  # W&B, MLflow: what TensorBoard gets, they get too
         self.finished = False
         self.opened = False
+        self.trackers_started = False
 
     def open(self) -> RunLogger:
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -151,8 +152,15 @@ class RunLogger:
         self.tb = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=purge)
         self.progress = Progress(self.total_steps, self.show_progress)
         self.opened = True
-        self.trackers.start(self.run_dir, resuming=self.resume_step is not None)
+        self.start_trackers()
         return self
+
+    def start_trackers(self) -> None:
+        """Open (or, resuming, reopen) the trackers' runs; rl-train does it before it writes into the run
+        directory, so a tracker that cannot start leaves nothing behind. Once only."""
+        if not self.trackers_started:
+            self.trackers.start(self.run_dir, resuming=self.resume_step is not None)
+            self.trackers_started = True
 
     def _scalars(self, step: int, row: Mapping[str, Any]) -> None:
         scalars = {}
@@ -220,6 +228,7 @@ class RunLogger:
 
     def close(self) -> None:
         if not self.opened:
+            self.trackers.close(self.finished)  # started, but the run stopped before its logs opened
             return
         self.opened = False
         try:

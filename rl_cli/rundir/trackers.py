@@ -7,13 +7,16 @@ eval scalars, the eval video and, at the end, the final and best return; ``RunLo
 train()'s ``finally``) closes each tracker's run, so the jobs of a sweep never log into one another's runs. A
 sweep's jobs share one W&B group and one MLflow experiment, named after the sweep directory.
 
-A tracker that fails in the middle of a run says so in one line and is switched off; the run goes on (TensorBoard
+Trackers start before the run directory is written (rl-train's start): one that cannot start (an MLflow server
+that does not answer, a bad ``WANDB_MODE``) is one line and exit 2, and the fixed rerun finds the directory as it
+was. A tracker that fails in the middle of a run says so in one line and is switched off; the run goes on (TensorBoard
 and the CSVs have everything). A resumed run continues the tracker runs it started (their ids are kept in
 ``<run dir>/trackers.json``); points logged between its checkpoint and the stop stay there.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
 import json
@@ -21,7 +24,7 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -134,6 +137,9 @@ class MlflowTracker(Tracker):
         self.Metric, self.Param, self.MlflowException = Metric, Param, MlflowException
         self.settings, self.config = dict(settings), dict(config)
         uri = self.settings.get("tracking_uri")
+        # tracking_uri: null means MLflow's own MLFLOW_TRACKING_URI, which counts as the user's choice all the same
+        self.where = "logger.mlflow.tracking_uri" if uri is not None else "MLFLOW_TRACKING_URI"
+        uri = uri if uri is not None else os.environ.get("MLFLOW_TRACKING_URI")
         if uri is not None and str(uri).startswith("file:"):
             # MLflow 3 refuses a file store unless told: here the user named one
             os.environ.setdefault("MLFLOW_ALLOW_FILE_STORE", "true")
@@ -141,7 +147,8 @@ class MlflowTracker(Tracker):
             self.client = MlflowClient(tracking_uri=uri)
         except MlflowException as exc:
             first = first_line(exc)
-            raise ConfigError(f"logger.mlflow.tracking_uri={uri!r} cannot be used: {first}") from exc
+            raise ConfigError(f"{self.where}={uri!r} cannot be used: {first}") from exc
+        self.uri = uri
         self.run_id: str | None = None
 
     def _experiment_id(self, name: str) -> str:
@@ -154,6 +161,13 @@ class MlflowTracker(Tracker):
             return str(self.client.get_experiment_by_name(name).experiment_id)
 
     def start(self, run_dir: Path, resuming: bool) -> str:
+        with quick_requests():  # a server that does not answer is one line in seconds, not minutes of retries
+            try:
+                return self._start(run_dir, resuming)
+            except self.MlflowException as exc:
+                raise ConfigError(f"{self.where}={self.uri!r}: could not start a run ({first_line(exc)})") from exc
+
+    def _start(self, run_dir: Path, resuming: bool) -> str:
         s = self.settings
         run_id = _read_ids(run_dir).get(self.backend) if resuming else None
         if run_id is not None:
@@ -189,6 +203,23 @@ class MlflowTracker(Tracker):
         if self.run_id is not None:
             run_id, self.run_id = self.run_id, None
             self.client.set_terminated(run_id, status="FINISHED" if finished else "FAILED")
+
+
+# MLflow's HTTP client retries a request 7 times with backoff (over four minutes for a server that is not there);
+# while a run starts its tracker, one try with a short timeout, unless the user set these variables
+QUICK_MLFLOW_REQUESTS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "10"}
+
+
+@contextlib.contextmanager
+def quick_requests() -> Iterator[None]:
+    """QUICK_MLFLOW_REQUESTS for the duration (the user's own values win), then the environment as it was."""
+    added = {k: v for k, v in QUICK_MLFLOW_REQUESTS.items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for key in added:
+            os.environ.pop(key, None)
 
 
 TRACKERS: dict[str, type[Tracker]] = {"wandb": WandbTracker, "mlflow": MlflowTracker}
