@@ -63,13 +63,23 @@ def one_step_td3(tmp_path_factory, worker_id) -> float:
         return float((root / "td3_pendulum_10k.final").read_text())
 
 
+# TD7 does about seven times TD3's work per update (65 against 9 ms on one thread of the AMD EPYC) and learns
+# Pendulum sooner: its case runs 5k steps (4k updates), which reached -147, -238 and -149 on seeds 0, 1 and 2
+# (10k steps: -111 on seed 0). Its policy checkpoints evaluate the best assessed policy, so a lucky early episode
+# can hold the checkpoint for a while (seed 0 kept one policy from 4k to 8k steps).
+STEPS = {"td7": 5000}
+
+
 @pytest.mark.parametrize("algo", algo_options())
 def test_pendulum_10k_steps(algo, tmp_path, request):
+    steps = STEPS.get(algo, 10000)
     if algo == "td3":
         final = request.getfixturevalue("one_step_td3")
     else:
-        final = train(compose_cfg([*PENDULUM, f"algo={algo}"]), run_dir=tmp_path)
-    assert final >= -250, f"{algo} on Pendulum-v1 reached {final:.1f} after 10k steps"
+        budget = [o for o in PENDULUM if not o.startswith(("total_steps=", "eval.every="))]
+        cfg = compose_cfg([*budget, f"total_steps={steps}", f"eval.every={steps}", f"algo={algo}"])
+        final = train(cfg, run_dir=tmp_path)
+    assert final >= -250, f"{algo} on Pendulum-v1 reached {final:.1f} after {steps} steps"
 
 
 def test_td3_n_step_3_pendulum_10k_steps(one_step_td3, tmp_path):
