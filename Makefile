@@ -20,7 +20,7 @@ STAMP  := $(VENV)/.installed-$(EXTRAS)
 BASE   := $(VENV)/.installed-base
 export MUJOCO_GL ?= egl
 
-.PHONY: venv system-deps train test test-fast lint bench benchmark benchmark-collect clean
+.PHONY: venv system-deps train test test-fast lint docs bench benchmark benchmark-collect clean
 
 venv: $(STAMP)
 
@@ -53,6 +53,10 @@ test-fast: venv
 lint: venv
 	$(BIN)/ruff check .
 
+# the documentation site (docs/, mkdocs.yml) into site/, every warning an error
+docs: venv
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
+
 bench:
 	$(MAKE) venv EXTRAS=dev,bench
 	$(BIN)/python benchmarks/sps.py
@@ -68,5 +72,5 @@ benchmark-collect: venv
 	$(BIN)/python benchmarks/mujoco/run.py --collect
 
 clean:
-	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) build dist site *.egg-info .pytest_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

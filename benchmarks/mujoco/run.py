@@ -709,6 +709,7 @@ def collect() -> None:
     comparable = like_for_like(runs, cells)
     (RESULTS / "table.md").write_text(f"{comparable}\n{matrix}\n{detail}")
     put_in_readme(REPO / "README.md", comparable)
+    put_in_readme(REPO / "docs" / "benchmark.md", comparable)
     put_in_readme(HERE / "README.md", f"{comparable}\n{matrix}\n{detail}")
     print(f"{comparable}\n{matrix}\n{detail}")
 

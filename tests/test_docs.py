@@ -1,0 +1,67 @@
+"""The documentation cannot drift: every rl-train line of the README and the docs composes and validates, the
+architecture page names every module of the package once, and the testing page every test module."""
+
+from __future__ import annotations
+
+import re
+import shlex
+
+import pytest
+
+from rl_cli.config.schema import validate
+
+from .conftest import REPO, compose_cfg
+
+PAGES = [REPO / "README.md", *sorted((REPO / "docs").rglob("*.md"))]
+
+
+def command_lines(command: str) -> list[tuple[str, str]]:
+    """(page, line) for every line of a fenced block that runs ``command``, comments and placeholders kept out."""
+    found = []
+    for page in PAGES:
+        fence = False
+        for line in page.read_text().replace("\\\n", " ").splitlines():  # continuation lines joined
+            if line.startswith("```"):
+                fence = not fence
+                continue
+            text = line.split(" #", 1)[0].strip()
+            if fence and (text.startswith(command + " ") or text == command):
+                found.append((page.relative_to(REPO).as_posix(), text))
+    return found
+
+
+RL_TRAIN_LINES = command_lines("rl-train")
+
+
+def test_the_pages_show_rl_train_lines():
+    assert len(RL_TRAIN_LINES) >= 10
+
+
+@pytest.mark.parametrize(("page", "line"), RL_TRAIN_LINES)
+def test_every_rl_train_line_of_the_docs_composes_and_validates(page, line):
+    words = shlex.split(line)[1:]
+    overrides = [w for w in words if w not in ("-m", "--multirun") and not w.startswith("--")
+                 and not w.startswith(("hydra.", "hydra/")) and "<" not in w]
+    if any(w in ("--cfg", "--help") for w in words):
+        overrides = [w for w in overrides if w not in ("job", "hydra", "all")]
+    if "-m" in words or "--multirun" in words:  # a sweep: each of its first values stands for the job
+        overrides = [re.sub(r"=([^,]*),.*", r"=\1", w) if "=" in w and "[" not in w else w for w in overrides]
+    validate(compose_cfg(overrides))
+
+
+def test_the_architecture_page_names_every_module_once():
+    text = (REPO / "docs" / "contributing" / "architecture.md").read_text()
+    package = REPO / "rl_cli"
+    for path in sorted(package.rglob("*.py")):
+        if path.name == "__init__.py" and path.parent != package and path.parent.parent != package / "algorithms":
+            continue  # a subpackage's own __init__ is named by the subpackage
+        name = path.name if path.parent.parent != package / "algorithms" else f"{path.parent.name}/"
+        assert name in text, f"docs/contributing/architecture.md does not name {path.relative_to(REPO)}"
+    for folder in sorted(p for p in package.iterdir() if p.is_dir() and (p / "__init__.py").exists()):
+        assert f"{folder.name}/" in text, f"docs/contributing/architecture.md does not name rl_cli/{folder.name}/"
+
+
+def test_the_testing_page_names_every_test_module():
+    text = (REPO / "docs" / "contributing" / "testing.md").read_text()
+    for path in sorted((REPO / "tests").glob("test_*.py")):
+        assert f"`{path.name}`" in text, f"docs/contributing/testing.md does not name tests/{path.name}"
