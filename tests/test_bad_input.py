@@ -73,6 +73,9 @@ CASES = [
     (["algo=sac", "replay=prioritized"], "replay=prioritized: sac sets no priorities"),
     (["replay=lap"], "replay/lap"),
     (["update_schedule=episode", "env.num_envs=2"], "must be 1 with update_schedule=episode"),
+    (["algo=td7", "update_schedule=step"], "algo.policy_checkpoints=true needs update_schedule=episode"),
+    (["algo=td7", "algo.lap_alpha=2"], "algo.lap_alpha=2.0 is not allowed"),
+    (["algo=td7", "algo.target_every=0"], "algo.target_every=0 is not allowed"),
 ]
 
 
@@ -149,3 +152,11 @@ def test_a_long_error_line_is_shortened_at_a_word_not_cut_mid_sentence():
     assert short.endswith(" ...") and len(short) <= 124 and long.startswith(short[:-4])
     assert long[len(short) - 4] == " "  # the cut falls between two words
     assert first_line(ValueError("one line\nmore")) == "one line" and first_line(KeyError()) == "KeyError"
+
+
+def test_a_sweep_with_cfg_is_a_usage_line(tmp_path):
+    """Hydra refuses -m with --cfg; that was an "unexpected ValueError", exit 1."""
+    result = run_in_process(cli, "rl-train", ["-m", "seed=0,1", "env=pendulum", "--cfg", "job"])
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: Only one of --run, --multirun, --cfg") and "without -m" in lines[0]

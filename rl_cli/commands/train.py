@@ -258,6 +258,9 @@ def failure(exc: BaseException) -> tuple[int, str]:
         return 1, "error: out of memory (a smaller algo.buffer_size or algo.batch_size needs less)"
     if (line := _unwritable_run_dir(exc)) is not None:
         return 2, line
+    if isinstance(exc, ValueError) and str(exc).startswith("Only one of --run, --multirun, --cfg"):  # Hydra's own
+        return 2, (f"error: {exc}: -m sweeps, --cfg prints one config; to see a sweep job's config, give its values "
+                   "without -m (rl-train seed=1 --cfg job)")
     if isinstance(exc, ValueError) and "No trials are completed yet" in str(exc):  # Optuna's study.best_trial
         return 1, ("error: no trial of the Optuna study completed (each one failed: see the jobs above), so it has "
                    "no best trial and wrote no optimization_results.yaml")
