@@ -5,14 +5,17 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
 import struct
+import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from .conftest import TINY, compose_cfg, run_cli, train_cli
+from .conftest import RL_TRAIN, TINY, compose_cfg, run_cli, train_cli
 
 wandb_pb2 = pytest.importorskip("wandb.proto.wandb_internal_pb2")
 mlflow_client = pytest.importorskip("mlflow.tracking")
@@ -239,3 +242,97 @@ def test_mlflow_tracking_uri_in_the_environment_is_taken_like_the_config_key(tmp
     client = mlflow_client.MlflowClient(tracking_uri=uri)
     (run,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
     assert [m.step for m in client.get_metric_history(run.info.run_id, "eval/return_mean")] == [200, 400]
+
+
+KILLED = ["env=pendulum", "total_steps=900", "learning_starts=200", "algo.batch_size=64", "eval.every=300",
+          "eval.episodes=1", "log.every=100", "checkpoint.every=300", "log.progress=false", "threads=1",
+          "logger=[wandb,mlflow]"]
+
+
+def csv_column(path: Path, name: str) -> list[float]:
+    with open(path, newline="") as handle:
+        return [float(row[name]) for row in csv.DictReader(handle)]
+
+
+def wandb_points(run_dir: Path, tag: str) -> list[tuple[int, float]]:
+    """(env_step, value) of every W&B history row holding ``tag``, over all the run files of the run's id (one per
+    process that ran it), in the order written."""
+    paths = sorted((run_dir / "wandb").glob("*run-*/run-*.wandb"))
+    rows = [{"/".join(i.nested_key) or i.key: json.loads(i.value_json) for i in r.history.item}
+            for path in paths for r in wandb_records(path) if r.WhichOneof("record_type") == "history"]
+    return [(int(row["env_step"]), row[tag]) for row in rows if tag in row]
+
+
+@pytest.mark.slow
+def test_a_run_killed_with_its_group_and_resumed_leaves_every_row_in_each_tracker_once(tmp_path, monkeypatch):
+    """SIGKILL to the process group (wandb-core with it) after a checkpoint and after rows beyond it: W&B had lost
+    what wandb-core had not written (all of it, in the issue's case), and MLflow held the rows after the checkpoint
+    that the resumed run makes again. After resume=auto each holds every train.csv and eval.csv row exactly once."""
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")  # for this test's own client (the runs set it themselves)
+    uri = f"file:{tmp_path / 'mlruns'}"
+    run_dir = tmp_path / "run"
+    args = [*KILLED, f"logger.mlflow.tracking_uri={uri}", f"hydra.run.dir={run_dir}"]
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    proc = subprocess.Popen([str(RL_TRAIN), *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    deadline = time.monotonic() + 180
+    while not (list((run_dir / "checkpoints").glob("step_*.pt")) and 400 in _steps(run_dir / "train.csv")):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    (mlrun,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
+    assert 400 in {m.step for m in client.get_metric_history(mlrun.info.run_id, "perf/sps")}  # past step_300.pt
+
+    resumed = run_cli([*args, "resume=auto"], cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "resuming from" in resumed.stdout
+    train_steps = _steps(run_dir / "train.csv")
+    eval_steps, eval_returns = _steps(run_dir / "eval.csv"), csv_column(run_dir / "eval.csv", "return_mean")
+    assert train_steps == list(range(100, 901, 100)) and eval_steps == [300, 600, 900]
+
+    wb_train = wandb_points(run_dir, "perf/sps")
+    assert sorted(step for step, _ in wb_train) == train_steps
+    assert sorted(wandb_points(run_dir, "eval/return_mean")) == list(zip(eval_steps, eval_returns, strict=True))
+    assert len(list((run_dir / "wandb").glob("offline-run-*/run-*.wandb"))) == 2  # one run id, two processes
+
+    ml_train = client.get_metric_history(mlrun.info.run_id, "perf/sps")
+    assert sorted(m.step for m in ml_train) == train_steps
+    ml_eval = client.get_metric_history(mlrun.info.run_id, "eval/return_mean")
+    assert sorted((m.step, m.value) for m in ml_eval) == list(zip(eval_steps, eval_returns, strict=True))
+    assert client.get_run(mlrun.info.run_id).info.status == "FINISHED"
+
+
+def _steps(path: Path) -> list[int]:
+    try:
+        return [int(line.split(",")[0]) for line in path.read_text().splitlines()[1:] if line]
+    except (OSError, ValueError):
+        return []
+
+
+@pytest.mark.slow
+def test_the_wandb_run_file_reader_stops_at_a_torn_tail(tmp_path):
+    """What a resumed run counts as held (rl_cli/rundir/wandb_log.py): every whole record before a cut, none
+    after, and nothing from a chunk whose bytes were changed."""
+    from rl_cli.rundir import wandb_log
+
+    result = train_cli(*TINY, "logger=wandb", f"hydra.run.dir={tmp_path / 'run'}")
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert wandb_run(tmp_path / "run")["exit"] == 0  # wandb-core has written the whole file
+    (path,) = (tmp_path / "run" / "wandb").glob("offline-run-*/run-*.wandb")
+    whole = list(wandb_log.history(path))
+    assert [row["env_step"] for row in whole if "perf/sps" in row] == _steps(tmp_path / "run" / "train.csv")
+    data = path.read_bytes()
+    reference = wandb_records(path)
+    for cut in (len(data) // 3, len(data) // 2, len(data) - 3):
+        torn = tmp_path / f"torn_{cut}.wandb"
+        torn.write_bytes(data[:cut])
+        got = [r.SerializeToString() for r in wandb_log.records(torn)]
+        assert 0 < len(got) < len(reference)
+        assert got == [r.SerializeToString() for r in reference[:len(got)]]
+    damaged = bytearray(data)
+    damaged[len(data) // 2] ^= 0xFF
+    (tmp_path / "damaged.wandb").write_bytes(bytes(damaged))
+    got = [r.SerializeToString() for r in wandb_log.records(tmp_path / "damaged.wandb")]
+    assert got == [r.SerializeToString() for r in reference[:len(got)]] and len(got) < len(reference)

@@ -37,6 +37,9 @@ TB_TAGS = {
     "episode_return": "train/episode_return", "episode_length": "train/episode_length", "sps": "perf/sps",
     "return_mean": "eval/return_mean", "return_std": "eval/return_std", "length_mean": "eval/length_mean",
 }
+# a tag that every train row carries (sps is always measured), and one that every eval row does: how a resumed run
+# asks a tracker which rows it holds
+ROW_MARKERS = (TB_TAGS["sps"], TB_TAGS["return_mean"])
 
 
 def _fmt(value: Any) -> str:
@@ -153,22 +156,42 @@ class RunLogger:
         self.progress = Progress(self.total_steps, self.show_progress)
         self.opened = True
         self.start_trackers()
+        if self.resume_step is not None:
+            self._catch_up_trackers()
         return self
 
     def start_trackers(self) -> None:
         """Open (or, resuming, reopen) the trackers' runs; rl-train does it before it writes into the run
         directory, so a tracker that cannot start leaves nothing behind. Once only."""
         if not self.trackers_started:
-            self.trackers.start(self.run_dir, resuming=self.resume_step is not None)
+            self.trackers.start(self.run_dir, resuming=self.resume_step is not None, markers=ROW_MARKERS)
             self.trackers_started = True
 
-    def _scalars(self, step: int, row: Mapping[str, Any]) -> None:
-        scalars = {}
+    def _catch_up_trackers(self) -> None:
+        """Resuming: send the trackers the kept rows of train.csv and eval.csv that they lack (a crash can lose
+        what a tracker had not yet written); TrackerSet skips those they hold."""
+        if not self.trackers.trackers:
+            return
+        for log in (self.train_csv, self.eval_csv):
+            log.file.flush()
+            with open(log.file.name, newline="") as handle:
+                for row in csv.DictReader(handle):
+                    values = {key: float(text) for key, text in row.items() if key in self.tags and text}
+                    self.trackers.log_scalars(self._tagged(values), int(row["step"]))
+
+    def _tagged(self, row: Mapping[str, Any]) -> dict[str, float]:
+        """A row's finite values under their TensorBoard tags (what TensorBoard and the trackers get)."""
+        tagged = {}
         for key, value in row.items():
             tag = self.tags.get(key)
             if tag is not None and value is not None and math.isfinite(value):
-                self.tb.add_scalar(tag, value, step)
-                scalars[tag] = float(value)
+                tagged[tag] = float(value)
+        return tagged
+
+    def _scalars(self, step: int, row: Mapping[str, Any]) -> None:
+        scalars = self._tagged(row)
+        for tag, value in scalars.items():
+            self.tb.add_scalar(tag, value, step)
         self.trackers.log_scalars(scalars, step)
 
     def log_train(self, row: Mapping[str, Any]) -> None:
@@ -186,9 +209,10 @@ class RunLogger:
         self.tb.flush()
 
     def restore_eval(self, row: Mapping[str, Any]) -> None:
-        """An eval row lost at the resumed checkpoint's own step, recomputed: into eval.csv only (TensorBoard
-        kept its point)."""
+        """An eval row lost at the resumed checkpoint's own step, recomputed: into eval.csv, and to a tracker that
+        lacks it (TensorBoard kept its point)."""
         self.eval_csv.write(row)
+        self.trackers.log_scalars(self._tagged(row), row["step"])
         self.last_eval = row["return_mean"]
 
     @property

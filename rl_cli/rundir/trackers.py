@@ -11,7 +11,11 @@ Trackers start before the run directory is written (rl-train's start): one that 
 that does not answer, a bad ``WANDB_MODE``) is one line and exit 2, and the fixed rerun finds the directory as it
 was. A tracker that fails in the middle of a run says so in one line and is switched off; the run goes on (TensorBoard
 and the CSVs have everything). A resumed run continues the tracker runs it started (their ids are kept in
-``<run dir>/trackers.json``); points logged between its checkpoint and the stop stay there.
+``<run dir>/trackers.json``) and makes them hold every row of train.csv and eval.csv once: it asks each tracker which
+steps it holds (MLflow: the run's metric history; W&B: its local run files, rl_cli/rundir/wandb_log.py), re-sends
+the kept rows it lacks (a crash can lose what the tracker had not yet written, all of it for W&B killed with
+SIGKILL) and skips the rows it already has (those logged between the checkpoint and the crash: an exact resume
+makes them again, with the same values but for the timings).
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -80,6 +84,7 @@ class Tracker:
     backend = ""
 
     def start(self, run_dir: Path, resuming: bool) -> str: ...
+    def held_steps(self, run_dir: Path, tags: Sequence[str]) -> dict[str, set[int]]: ...
     def log_scalars(self, scalars: Mapping[str, float], step: int) -> None: ...
     def log_video(self, tag: str, gif: Path, step: int) -> None: ...
     def log_summary(self, metrics: Mapping[str, float], step: int) -> None: ...
@@ -106,6 +111,18 @@ class WandbTracker(Tracker):
         self.run.define_metric(STEP_KEY)
         self.run.define_metric("*", step_metric=STEP_KEY)
         return str(self.run.id)
+
+    def held_steps(self, run_dir: Path, tags: Sequence[str]) -> dict[str, set[int]]:
+        from rl_cli.rundir import wandb_log
+
+        held: dict[str, set[int]] = {tag: set() for tag in tags}
+        for path in wandb_log.run_files(run_dir, str(self.run.id)):
+            for row in wandb_log.history(path):
+                if STEP_KEY in row:
+                    for tag in tags:
+                        if tag in row:
+                            held[tag].add(int(row[STEP_KEY]))
+        return held
 
     def log_scalars(self, scalars: Mapping[str, float], step: int) -> None:
         self.run.log({**scalars, STEP_KEY: step})
@@ -184,6 +201,10 @@ class MlflowTracker(Tracker):
         self.client.log_dict(self.run_id, {k: v for k, v in self.config.items() if k != "hydra"}, "config.yaml")
         return self.run_id
 
+    def held_steps(self, run_dir: Path, tags: Sequence[str]) -> dict[str, set[int]]:
+        with quick_requests():
+            return {tag: {m.step for m in self.client.get_metric_history(self.run_id, tag)} for tag in tags}
+
     def _metrics(self, values: Mapping[str, float], step: int) -> None:
         now = int(time.time() * 1000)
         metrics = [self.Metric(k, float(v), now, step) for k, v in values.items()]
@@ -238,9 +259,14 @@ class TrackerSet:
     def __init__(self, trackers: list[Tracker]):
         self.trackers = list(trackers)
         self.media: Path | None = None  # a temp folder for the GIFs handed to the trackers
+        # resuming: per backend, the steps at which its run already holds each marker tag (a row with a marker at
+        # a held step is not sent to it again)
+        self.held: dict[str, dict[str, set[int]]] = {}
 
-    def _each(self, what: str, call: Any) -> None:
+    def _each(self, what: str, call: Any, only: Any = None) -> None:
         for tracker in list(self.trackers):
+            if only is not None and not only(tracker):
+                continue
             try:
                 call(tracker)
             except Exception as exc:
@@ -250,7 +276,9 @@ class TrackerSet:
                       "off for the rest of this run (TensorBoard and the CSVs have everything)", file=sys.stderr)
                 self._close_one(tracker, finished=False)
 
-    def start(self, run_dir: Path, resuming: bool) -> None:
+    def start(self, run_dir: Path, resuming: bool, markers: Sequence[str] = ()) -> None:
+        """Open each tracker's run; resuming, also learn which steps it holds of each ``markers`` tag (one tag
+        that every row of a kind carries: a train row, an eval row)."""
         ids = _read_ids(run_dir) if resuming else {}
         for tracker in self.trackers:
             try:
@@ -263,10 +291,19 @@ class TrackerSet:
                                   f"{first})") from exc
         if self.trackers:
             _write_ids(run_dir, ids)
+        if resuming and markers:
+            self._each("read back what it holds",
+                       lambda t: self.held.__setitem__(t.backend, t.held_steps(run_dir, markers)))
+
+    def _lacks(self, tracker: Tracker, scalars: Mapping[str, float], step: int) -> bool:
+        held = self.held.get(tracker.backend, {})
+        return not any(step in held[tag] for tag in scalars if tag in held)
 
     def log_scalars(self, scalars: Mapping[str, float], step: int) -> None:
+        """To every tracker that does not hold this row yet (see ``start``)."""
         if scalars:
-            self._each("log scalars", lambda t: t.log_scalars(scalars, step))
+            self._each("log scalars", lambda t: t.log_scalars(scalars, step),
+                       only=lambda t: self._lacks(t, scalars, step))
 
     def log_video(self, tag: str, gif_bytes: bytes, step: int) -> None:
         if not self.trackers:
