@@ -342,29 +342,45 @@ def test_a_full_disk_under_rl_report_and_rl_export_names_the_file_and_the_retry_
         assert result.returncode == 0 and target.stat().st_size > 20_000, result.stderr
 
 
+def _temp_files(directory: Path) -> list[str]:
+    try:
+        return [name for name in os.listdir(directory) if name.startswith(".")]
+    except FileNotFoundError:
+        return []
+
+
+@pytest.mark.slow
 def test_a_second_ctrl_c_during_the_final_checkpoint_leaves_only_complete_files(tmp_path):
+    """The second SIGINT is sent once the stop's checkpoint write is seen under way (its temp file is there), and
+    the exit line says that it came inside the write: a test that no longer hit the write would fail, not pass."""
     run = tmp_path / "run"
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
-    # a Hopper buffer of 2000+ rows makes the stop's checkpoint write long enough for the second Ctrl-C to land
-    args = [*TINY, "env=hopper", "total_steps=100000", "learning_starts=3000", "checkpoint.every=1000",
-            f"hydra.run.dir={run}"]
+    # a Hopper buffer of 10000 rows makes the stop's write last long enough to be seen (milliseconds)
+    args = [*TINY, "env=hopper", "total_steps=100000", "learning_starts=20000", "checkpoint.every=10000",
+            "eval.every=100000", f"hydra.run.dir={run}"]
     proc = subprocess.Popen([str(Path(sys.executable).parent / "rl-train"), *args], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not (run / "checkpoints" / "step_0000002000.pt").exists():
+    checkpoints = run / "checkpoints"
+    deadline = time.monotonic() + 180
+    while not (checkpoints / "step_0000010000.pt").exists():
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
         time.sleep(0.02)
+    while _temp_files(checkpoints):  # the periodic write's own temp files
+        time.sleep(0.001)
     proc.send_signal(signal.SIGINT)
-    time.sleep(0.01)
+    while not _temp_files(checkpoints):  # the stop's write has begun
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode in (130, 128 + signal.SIGINT), err
+    assert proc.returncode == 130, err
     lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and "Traceback" not in err, err
-    assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]
-    last = load(run / "checkpoints" / "last.pt")
-    assert last["counters"]["step"] >= 2000
-    resumed = rl_train(*args, "total_steps=3300", "resume=auto")
+    assert lines == ["stopped by a second Ctrl-C, which came during a checkpoint write and waited for it to be "
+                     "complete; the checkpoints written are complete (resume=auto)"], err
+    assert not _temp_files(checkpoints)
+    last = load(checkpoints / "last.pt")
+    step = last["counters"]["step"]
+    assert step > 10000  # the stop's own checkpoint, whole
+    resumed = rl_train(*args, f"total_steps={step + 200}", "resume=auto")
     assert resumed.returncode == 0, resumed.stderr
 
 

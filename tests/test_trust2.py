@@ -8,6 +8,7 @@ import csv
 import glob
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -387,7 +388,17 @@ def test_a_signal_stops_the_whole_sweep(launcher, signum, target, tmp_path):
     assert len(summary) == 1 and summary[0].startswith(f"sweep stopped by {signal.Signals(signum).name}:"), out
     assert "Error executing job" not in out + err and "Traceback" not in out + err
     rows = _index(tmp_path)
-    stopped = [row for row in rows if row["status"] == "stopped"]
+    # every job directory has its row: a job handed over after the stop (joblib's third) never began, and says so
+    jobs = [p.name for p in (tmp_path / "sweep").iterdir() if p.is_dir() and not p.name.startswith(".")]
+    assert sorted(row["dir"] for row in rows) == sorted(jobs)  # (.submitit/ is the launcher's own)
+    not_started = [row for row in rows if row["error"].startswith("not started")]
+    for row in not_started:
+        assert row["status"] == "stopped"
+        assert row["error"] == f"not started: the sweep was stopped by {signal.Signals(signum).name}; nothing was run"
+        assert sorted(p.name for p in (tmp_path / "sweep" / row["dir"]).iterdir()) == ["stopped.txt", "train.log"]
+    if launcher == "parallel":
+        assert [row["dir"] for row in not_started] == ["2_seed=2"], rows  # 3 jobs, 2 workers
+    stopped = [row for row in rows if row["status"] == "stopped" and row not in not_started]
     assert stopped and all(row["status"] in ("stopped", "finished") for row in rows), rows
     for row in stopped:  # which job stopped where, and its checkpoint is complete
         step = int(row["error"].split(" at step ")[1].split(";")[0])
@@ -407,18 +418,32 @@ def test_a_signal_stops_the_whole_sweep(launcher, signum, target, tmp_path):
         assert {row["status"] for row in _index(tmp_path)} == {"finished"} and len(_index(tmp_path)) == 3
 
 
+# after the first checkpoint (step 1000) every env step makes 8 updates of 1024-wide networks on batches of 1000
+# (seconds per step): the SIGTERM finds both jobs inside a step, so neither can write its stop checkpoint in time
+BUSY_AFTER_FIRST_CHECKPOINT = ["learning_starts=1000", "network.hidden_sizes=[1024,1024]", "algo.batch_size=1000",
+                               "algo.utd=8"]
+
+
 @pytest.mark.slow
 def test_a_job_that_does_not_stop_within_the_grace_period_is_killed(tmp_path):
-    # a grace of 0 s: the parent kills a job that is still writing; the sweep still ends with its index and line
-    proc = start_sweep(tmp_path, "parallel", env={"RL_CLI_STOP_GRACE_S": "0"})
+    """A grace of 0 s and two jobs busy in long steps: the parent kills both and names each in one warning line;
+    each keeps its previous checkpoint (last.pt at step 1000) and no stop record; the sweep still ends with its
+    index and its line."""
+    proc = start_sweep(tmp_path, "parallel", *BUSY_AFTER_FIRST_CHECKPOINT, env={"RL_CLI_STOP_GRACE_S": "0"})
     seen = wait_for_checkpoints(proc, tmp_path, 2)
     os.killpg(proc.pid, signal.SIGTERM)
     out, err = proc.communicate(timeout=240)
     assert proc.returncode == 143, err[-3000:]
     assert len([line for line in out.splitlines() if line.startswith("sweep stopped by SIGTERM:")]) == 1, out
     assert (tmp_path / "sweep" / "index.csv").is_file()
-    for job in (tmp_path / "sweep").glob("*/checkpoints"):
-        load(job / "last.pt")  # whatever was killed, last.pt is a complete checkpoint
+    killed = re.findall(r"^warning: job (\S+) \(pid \d+\) wrote no stop checkpoint within 0 s \(RL_CLI_STOP_GRACE_S\): "
+                        r"killed; its previous checkpoint stays valid$", err, flags=re.MULTILINE)
+    started = sorted(job.parent.name for job in (tmp_path / "sweep").glob("*/checkpoints"))
+    assert sorted(killed) == started == ["0_seed=0", "1_seed=1"], err[-3000:]
+    for name in started:
+        job = tmp_path / "sweep" / name
+        assert load(job / "checkpoints" / "last.pt")["counters"]["step"] == 1000  # the previous one, complete
+        assert not (job / "stopped.txt").exists()
     time.sleep(2)
     assert not _alive(seen - {proc.pid})
 

@@ -178,7 +178,8 @@ def write_failure(job_dir: Path, line: str, details: str, name: str = FAILURE_FI
 
 
 def is_job_dir(path: Path) -> bool:
-    return any((path / name).is_file() for name in (".hydra/config.yaml", FAILURE_FILE, REFUSED_FILE))
+    """A job's directory: its config, or a record of a job that failed, was refused or never started."""
+    return any((path / name).is_file() for name in (".hydra/config.yaml", FAILURE_FILE, REFUSED_FILE, STOP_FILE))
 
 
 def index_row(path: Path) -> dict[str, Any]:

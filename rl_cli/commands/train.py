@@ -47,7 +47,7 @@ from rl_cli.sweeps import index as callbacks
 from rl_cli.sweeps.launchers import threads_for_job
 from rl_cli.sweeps.stop_sweep import JobGuard
 from rl_cli.training import graceful_stop as signals
-from rl_cli.training.graceful_stop import GracefulStop, StopRequested, SweepStopped
+from rl_cli.training.graceful_stop import GracefulStop, InterruptedAfterWrite, StopRequested, SweepStopped
 
 if TYPE_CHECKING:
     from rl_cli.rundir.checkpoint import Resumable
@@ -240,6 +240,9 @@ def failure(exc: BaseException) -> tuple[int, str]:
     """
     if isinstance(exc, StopRequested):
         return 128 + exc.signum, str(exc)
+    if isinstance(exc, InterruptedAfterWrite):
+        return 130, ("stopped by a second Ctrl-C, which came during a checkpoint write and waited for it to be "
+                     "complete; the checkpoints written are complete (resume=auto)")
     if isinstance(exc, KeyboardInterrupt):
         return 130, "stopped by a second Ctrl-C; the checkpoints already written are complete (resume=auto)"
     if isinstance(exc, Diverged):
@@ -298,6 +301,15 @@ def _record_job_stop(exc: StopRequested) -> StoppedJob:
             (run_dir / STOP_FILE).write_text(f"{exc}\n")
     print(f"{exc} [job {HydraConfig.get().job.num}]", file=sys.stderr, flush=True)
     return StoppedJob(str(exc))
+
+
+def _record_job_not_started(signum: int) -> StoppedJob:
+    """A job the launcher handed over after the sweep was stopped: Hydra has made its directory (and train.log);
+    stopped.txt there says it never began, so the index has its row and resume=auto runs it from the start."""
+    line = f"not started: the sweep was stopped by {signal.Signals(signum).name}; nothing was run"
+    with contextlib.suppress(OSError):
+        (Path(HydraConfig.get().runtime.output_dir) / STOP_FILE).write_text(f"{line}\n")
+    return StoppedJob(line)
 
 
 def _record_job_failure(cfg: DictConfig, exc: BaseException) -> FailedJob:
@@ -364,7 +376,7 @@ def hydra_main(cfg: DictConfig) -> float | FailedJob:
     with JobGuard(Path(str(HydraConfig.get().sweep.dir))) as job:
         before = job.stopped_before_start()
         if before is not None:
-            return StoppedJob(f"not started: the sweep was stopped by {signal.Signals(before).name}")
+            return _record_job_not_started(before)
         try:
             return train(cfg)
         except StopRequested as exc:

@@ -69,6 +69,10 @@ class SweepStopped(BaseException):
         self.signum = signum
 
 
+class InterruptedAfterWrite(KeyboardInterrupt):
+    """A second Ctrl-C that came while a checkpoint was being written, raised once the write was complete."""
+
+
 class GracefulStop:
     WATCHED = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)
 
@@ -103,7 +107,7 @@ class GracefulStop:
         finally:
             self.writing = False
         if self.interrupt_pending:
-            raise KeyboardInterrupt
+            raise InterruptedAfterWrite
 
     def install(self) -> GracefulStop:
         if _first is None and _early is not None:  # it came while the command was importing
