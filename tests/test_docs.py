@@ -1,10 +1,15 @@
-"""The documentation cannot drift: every rl-train line of the README and the docs composes and validates, the
-architecture page names every module of the package once, and the testing page every test module."""
+"""The documentation cannot drift: every rl-train line of the README and the docs composes and validates, every
+rl-eval, rl-export and rl-report line uses options that the command's --help shows, the architecture page names
+every module of the package, and the testing page every test module."""
 
 from __future__ import annotations
 
+import functools
 import re
 import shlex
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -65,3 +70,31 @@ def test_the_testing_page_names_every_test_module():
     text = (REPO / "docs" / "contributing" / "testing.md").read_text()
     for path in sorted((REPO / "tests").glob("test_*.py")):
         assert f"`{path.name}`" in text, f"docs/contributing/testing.md does not name tests/{path.name}"
+
+
+OTHER_COMMANDS = ("rl-eval", "rl-export", "rl-report")
+
+
+@functools.cache
+def help_text(command: str) -> str:
+    result = subprocess.run([str(Path(sys.executable).parent / command), "--help"], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, f"{command} --help: exit {result.returncode}: {result.stderr[-500:]}"
+    return result.stdout
+
+
+@pytest.mark.parametrize(("page", "line"), [pl for c in OTHER_COMMANDS for pl in command_lines(c)])
+def test_every_other_command_line_of_the_docs_uses_options_its_help_shows(page, line):
+    """rl-eval and rl-export take key=value (their --help ends with the keys), rl-report takes --options."""
+    words = shlex.split(line)
+    shown = help_text(words[0])
+    if words[0] == "rl-report":
+        unknown = [w.split("=")[0] for w in words[1:] if w.startswith("--") and w.split("=")[0] not in shown]
+    else:
+        keys = {item.split("=")[0] for item in shown.split("keys:", 1)[1].replace(",", " ").split()}
+        unknown = [w.split("=")[0] for w in words[1:] if "=" in w and w.split("=")[0] not in keys]
+    assert not unknown, f"{page}: `{line}` uses {unknown}, which `{words[0]} --help` does not show"
+
+
+def test_the_pages_show_every_other_command():
+    assert {c for c in OTHER_COMMANDS if command_lines(c)} == set(OTHER_COMMANDS)
