@@ -11,6 +11,9 @@ markdown_extensions:
   - toc:
       permalink: true
   - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: [benchmarks/mujoco/results]
+      check_paths: true
 validation:
   links:
     not_found: warn

@@ -277,3 +277,17 @@ def test_a_damaged_record_stops_collect_with_its_name_and_status_says_so(damage,
     run.status()
     status = capsys.readouterr().out
     assert "td3 Hopper-v5 seed 1" in status and "damaged record" in status
+
+
+def test_the_committed_tables_are_what_collect_makes_and_the_docs_include_them():
+    """results/provenance.md is runs.csv as a table (nobody writes it by hand); the benchmark page includes it and
+    table.md (pymdownx.snippets, a missing file fails make docs) instead of carrying copies; the README's copy
+    (GitHub cannot include) is table.md's like-for-like part."""
+    assert (run.RESULTS / "provenance.md").read_text() == run.provenance(run.read_ledger())
+    rows = run.read_ledger().values()
+    assert sum(line.count(" seed ") for line in (run.RESULTS / "provenance.md").read_text().splitlines()) == len(rows)
+    page = (REPO / "docs" / "benchmark.md").read_text()
+    assert '--8<-- "table.md"' in page and '--8<-- "provenance.md"' in page and run.TABLE_START not in page
+    readme = (REPO / "README.md").read_text()
+    copy = readme.split(run.TABLE_START, 1)[1].split(run.TABLE_END, 1)[0].strip()
+    assert copy and copy in (run.RESULTS / "table.md").read_text()

@@ -687,6 +687,20 @@ def like_for_like(runs: list, cells: list[Cell]) -> str:
     return "\n".join(out)
 
 
+def provenance(ledger: dict[str, dict[str, str]]) -> str:
+    """Which code made each record, and on which CPU kind (a run's last bits depend on it), from runs.csv: one row
+    per commit and host, oldest first."""
+    groups: dict[tuple[str, str], list[dict[str, str]]] = {}
+    for row in sorted(ledger.values(), key=lambda r: (r["finished"], r["record"])):
+        groups.setdefault((row["commits"], row["host"]), []).append(row)
+    lines = ["| records | commit | CPU kind | finished |", "|---|---|---|---|"]
+    for (commits, host), rows in groups.items():
+        names = ", ".join(f"{r['name']} {r['env_id'].removesuffix('-v5')} seed {r['seed']}" for r in rows)
+        kind = host.split("(", 1)[1].rstrip(")") if "(" in host else "not recorded (the Intel machine, AMX)"
+        lines.append(f"| {names} | {commits} | {kind} | {rows[-1]['finished'].split(' ')[0]} |")
+    return "\n".join(lines) + "\n"
+
+
 def put_in_readme(path: Path, table: str) -> None:
     text = path.read_text()
     if TABLE_START in text and TABLE_END in text:
@@ -707,10 +721,10 @@ def collect() -> None:
     write_report(runs, RESULTS)
     matrix, detail = tables(runs, cells)
     comparable = like_for_like(runs, cells)
+    # the docs include these files (pymdownx.snippets); the README, which GitHub shows as it is, gets a copy
     (RESULTS / "table.md").write_text(f"{comparable}\n{matrix}\n{detail}")
+    (RESULTS / "provenance.md").write_text(provenance(read_ledger()))
     put_in_readme(REPO / "README.md", comparable)
-    put_in_readme(REPO / "docs" / "benchmark.md", comparable)
-    put_in_readme(HERE / "README.md", f"{comparable}\n{matrix}\n{detail}")
     print(f"{comparable}\n{matrix}\n{detail}")
 
 
