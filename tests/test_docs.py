@@ -98,3 +98,11 @@ def test_every_other_command_line_of_the_docs_uses_options_its_help_shows(page, 
 
 def test_the_pages_show_every_other_command():
     assert {c for c in OTHER_COMMANDS if command_lines(c)} == set(OTHER_COMMANDS)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.relative_to(REPO).as_posix())
+def test_user_pages_state_what_is_true_now_without_dated_measurements(page):
+    """Dated measurements go to benchmarks/JOURNAL.md (one entry each, with commit and CPU kind); a page that
+    quotes a date is carrying a log."""
+    dates = re.findall(r"\b20\d\d-\d\d-\d\d\b", page.read_text())
+    assert not dates, f"{page.relative_to(REPO)} quotes {dates}: move the measurement to benchmarks/JOURNAL.md"
