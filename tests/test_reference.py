@@ -14,7 +14,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import shutil
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -23,13 +25,14 @@ import torch
 
 from rl_cli.training.threads import cpu_kind
 
-from .conftest import eval_cli, run_cli, train_cli
+from .conftest import RL_TRAIN, eval_cli, train_cli
 
 REFERENCE = Path(__file__).parent / "reference"
 PRE_REDESIGN = REFERENCE / "pre_redesign"  # ef56e1f's step-300 checkpoints and its eval.csv
 FIRST_RECORDING_CPU = "GenuineIntel-AVX512"  # where ef56e1f's numbers were recorded
 NOISE = {"td3": "gaussian", "ddpg": "ou"}
 RECORDED_FILES = ("eval.csv", "train.csv", "step_0000000300.pt", "step_0000000300.buffer.pt")
+WITHOUT_DEFAULTS = "without_thread_defaults"  # <kind>/<this>/<algo>/eval.csv: RL_CLI_THREAD_DEFAULTS=0's numbers
 
 
 def recorded(algo: str) -> Path:
@@ -103,20 +106,35 @@ def test_a_checkpoint_from_before_the_redesign_resumes_and_evaluates(algo, tmp_p
     assert report["step"] == 300 and report["algo"] == algo and len(report["returns"]) == 2
 
 
+def without_defaults(algo: str, run: Path) -> subprocess.CompletedProcess:
+    """The reference command with RL_CLI_THREAD_DEFAULTS=0 and no MKL_CBWR (this process's import of rl_cli set
+    it; the child must not get it)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("MKL_CBWR", "HYDRA_FULL_ERROR")}
+    return subprocess.run([str(RL_TRAIN), *command(algo, run)], cwd=run.parent, capture_output=True, text=True,
+                          timeout=600, env={**env, "RL_CLI_THREAD_DEFAULTS": "0"})
+
+
 @pytest.mark.parametrize("algo", ["td3", "ddpg"])
-def test_without_rl_clis_thread_defaults_the_first_recording_is_reproduced(algo, tmp_path, monkeypatch):
-    """RL_CLI_THREAD_DEFAULTS=0 (no MKL_CBWR) at one thread gives the numbers of the code before it, byte for byte:
-    the way to reproduce records made before (the MuJoCo benchmark's TD3/DDPG runs among them), on the CPU kind
-    they were made on."""
-    if not on_first_recording_cpu():
-        pytest.skip(f"the first recording was made on {FIRST_RECORDING_CPU} with AMX, this CPU is {cpu_kind()}"
-                    f"{' without AMX' if cpu_kind() == FIRST_RECORDING_CPU else ''}")
-    monkeypatch.delenv("MKL_CBWR", raising=False)  # this process's import of rl_cli set it; the child must not get it
-    result = run_cli(command(algo, tmp_path / "run"), cwd=tmp_path, env={"RL_CLI_THREAD_DEFAULTS": "0"})
+def test_without_rl_clis_thread_defaults_the_recorded_numbers_are_reproduced(algo, tmp_path):
+    """RL_CLI_THREAD_DEFAULTS=0 (no MKL_CBWR) at one thread is how records made before MKL_CBWR (the MuJoCo
+    benchmark's first TD3/DDPG runs) are reproduced, on the CPU kind they were made on: there (the AMX machine) it
+    gives the first recording, ef56e1f's eval.csv, byte for byte. On every other kind it must give that kind's own
+    recording of the same path (``--record-without-defaults``), so the path is held still everywhere; either way
+    the numbers differ from the MKL_CBWR recording, so the switch really is off."""
+    if on_first_recording_cpu():
+        expected = PRE_REDESIGN / algo / "eval.csv"
+    else:
+        expected = REFERENCE / cpu_kind() / WITHOUT_DEFAULTS / algo / "eval.csv"
+        if not expected.exists():
+            pytest.skip(f"no recording without rl_cli's thread defaults for this CPU kind ({cpu_kind()}): "
+                        "python -m tests.test_reference --record-without-defaults")
+    (tmp_path / "run").mkdir()
+    result = without_defaults(algo, tmp_path / "run")
     assert result.returncode == 0, result.stderr[-2000:]
-    first = (PRE_REDESIGN / algo / "eval.csv").read_bytes()
-    assert (tmp_path / "run" / "eval.csv").read_bytes() == first
-    assert first != (REFERENCE / FIRST_RECORDING_CPU / algo / "eval.csv").read_bytes()  # MKL_CBWR changed them
+    assert (tmp_path / "run" / "eval.csv").read_bytes() == expected.read_bytes()
+    strict = REFERENCE / (FIRST_RECORDING_CPU if on_first_recording_cpu() else cpu_kind()) / algo / "eval.csv"
+    if strict.exists():
+        assert expected.read_bytes() != strict.read_bytes()  # MKL_CBWR changes them
 
 
 def record(force: bool = False) -> Path:
@@ -137,8 +155,29 @@ def record(force: bool = False) -> Path:
     return target
 
 
+def record_without_defaults(force: bool = False) -> Path:
+    """This CPU kind's eval.csv of the reference command with RL_CLI_THREAD_DEFAULTS=0, for TD3 and DDPG."""
+    target = REFERENCE / cpu_kind() / WITHOUT_DEFAULTS
+    if target.exists() and not force:
+        raise SystemExit(f"{target} exists: a recording is made once, on purpose (--force replaces it)")
+    with tempfile.TemporaryDirectory() as scratch:
+        for algo in NOISE:
+            run = Path(scratch) / algo
+            run.mkdir()
+            result = without_defaults(algo, run)
+            if result.returncode != 0:
+                raise SystemExit(result.stderr)
+            (target / algo).mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(run / "eval.csv", target / algo / "eval.csv")
+    return target
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description="Record this CPU kind's reference runs (tests/reference/).")
-    parser.add_argument("--record", action="store_true", required=True)
+    what = parser.add_mutually_exclusive_group(required=True)
+    what.add_argument("--record", action="store_true", help="the runs with rl_cli's defaults (MKL_CBWR)")
+    what.add_argument("--record-without-defaults", action="store_true", help="RL_CLI_THREAD_DEFAULTS=0's eval.csv")
     parser.add_argument("--force", action="store_true", help="replace an existing recording")
-    print(f"recorded {record(parser.parse_args().force)}")
+    args = parser.parse_args()
+    made = record(args.force) if args.record else record_without_defaults(args.force)
+    print(f"recorded {made}")
