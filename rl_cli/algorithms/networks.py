@@ -168,7 +168,7 @@ def squashed_gaussian_log_prob(u: Tensor, eps: Tensor, log_std: Tensor) -> Tenso
 class _OutputLayer(torch.autograd.Function):
     """bias + x @ weight for an ensemble's output layer (weight [n, in, 1]): the forward is the same ``baddbmm``, the
     backward avoids batched products. MKL's batched products with one output column (or a contraction of one) took
-    5-10x longer than the same products as n plain ones (benchmarks/RESULTS.md, "The critics' output layer"), which
+    5-10x longer than the same products as n plain ones (benchmarks/JOURNAL.md, "The critics' output layer"), which
     give the same bits (tests/test_agent_math.py compares the gradients with autograd's for baddbmm). The forward
     stays batched: no faster form gave the same bits."""
 
