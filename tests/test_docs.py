@@ -106,3 +106,18 @@ def test_user_pages_state_what_is_true_now_without_dated_measurements(page):
     quotes a date is carrying a log."""
     dates = re.findall(r"\b20\d\d-\d\d-\d\d\b", page.read_text())
     assert not dates, f"{page.relative_to(REPO)} quotes {dates}: move the measurement to benchmarks/JOURNAL.md"
+
+
+CPU_KINDS = r"AuthenticAMD-AVX2|AuthenticAMD-AVX512|GenuineIntel-AVX512 \((?:no )?AMX\)"  # cpu_kind()'s names
+COMMIT = r"[^·]*(?:[0-9a-f]{7}|commit not recorded)[^·]*"
+JOURNAL_HEADING = re.compile(rf"^## (20\d\d-\d\d-\d\d) · ({CPU_KINDS}) · ({COMMIT}) · \S.*$")
+
+
+def test_every_journal_entry_has_its_date_cpu_kind_and_commit_newest_first():
+    headings = [line for line in (REPO / "benchmarks" / "JOURNAL.md").read_text().splitlines()
+                if line.startswith("## ")]
+    assert len(headings) >= 20
+    bad = [h for h in headings if not JOURNAL_HEADING.match(h)]
+    assert not bad, f"journal entries without date · CPU kind · commit · what: {bad[:3]}"
+    dates = [JOURNAL_HEADING.match(h).group(1) for h in headings]
+    assert dates == sorted(dates, reverse=True), "benchmarks/JOURNAL.md is newest first"
