@@ -53,9 +53,10 @@ def test_pending_skips_recorded_cells(bench):
 
 def test_plan_keeps_queue_order_and_the_minutes(bench):
     queue = cells(("sac", "hopper", 0, 70), ("sac", "hopper", 1, 70), ("td3", "ant", 0, 50), ("td3", "ant", 1, 30))
+    # td3 Ant seed 0 (50 min) does not fit in the 30 left beside sac Hopper seed 0: its first 100k (17 min) does
     assert [[c.label() for c in slot] for slot in run.plan(queue, 100, 2, {})] == [
-        ["sac Hopper-v5 seed 0", "td3 Ant-v5 seed 1"], ["sac Hopper-v5 seed 1"]]
-    assert run.plan(queue, 20, 2, {}) == []
+        ["sac Hopper-v5 seed 0", "td3 Ant-v5 seed 0 (to step 100000)"], ["sac Hopper-v5 seed 1", "td3 Ant-v5 seed 1"]]
+    assert run.plan(queue, 5, 2, {}) == []  # not even a first segment fits
     # a continued run needs only what is left after its checkpoint
     checkpoints = bench / "sweep" / "sac" / "hopper_seed0" / "checkpoints"
     checkpoints.mkdir(parents=True)
@@ -124,10 +125,10 @@ def test_pauses_are_left_out_of_the_measured_rate_and_the_running_time(bench, mo
 
 
 def test_a_job_that_finishes_early_takes_the_next_cell_that_still_fits(bench, monkeypatch):
-    """Planned for 100 min at the queue's guesses, two jobs get A and B, and C (60 min after A's 60) is left out;
-    the runs end at once here, so C then fits in the time left and runs once, while D (150 min) never fits; E,
-    whose run directory another rl-train holds, and F, a finished local run not yet collected, are skipped by the
-    plan and by the jobs."""
+    """Planned for 100 min at the queue's guesses, two jobs get A and B, and C (60 min) its first 200k steps in
+    the 40 min after A; D (150 min) fits nowhere in the plan, but the runs end at once here, so a job then takes
+    D's first 100k in the time left (200k would need all of it), once; E, whose run directory another rl-train
+    holds, and F, a finished local run not yet collected, are skipped by the plan and by the jobs."""
     from rl_cli.rundir.directory import RunDirLock
 
     queue = cells(("td3", "ant", 0, 60), ("td3", "ant", 1, 60), ("td3", "ant", 2, 60), ("sac", "ant", 0, 150),
@@ -142,13 +143,15 @@ def test_a_job_that_finishes_early_takes_the_next_cell_that_still_fits(bench, mo
     try:
         assert RunDirLock.held(queue[4].run_dir) and not RunDirLock.held(queue[0].run_dir)
         slots = run.plan(queue, 100, 2, {})
-        assert [[c.label() for c in slot] for slot in slots] == [["td3 Ant-v5 seed 0"], ["td3 Ant-v5 seed 1"]]
+        assert [[c.label() for c in slot] for slot in slots] == [
+            ["td3 Ant-v5 seed 0", "td3 Ant-v5 seed 2 (to step 200000)"], ["td3 Ant-v5 seed 1"]]
         plan_file = bench / "plan.json"
         run.write_plan(plan_file, slots, deadline=run.time.time() + 100 * 60)
         run.drive(plan_file)
     finally:
         lock.release()
-    assert sorted(ran) == ["td3 Ant-v5 seed 0", "td3 Ant-v5 seed 1", "td3 Ant-v5 seed 2"]
+    assert sorted(ran) == ["sac Ant-v5 seed 0 (to step 100000)", "td3 Ant-v5 seed 0", "td3 Ant-v5 seed 1",
+                           "td3 Ant-v5 seed 2 (to step 200000)"]
     assert not RunDirLock.held(queue[4].run_dir)  # the probe took no lock of its own
 
 
@@ -291,3 +294,21 @@ def test_the_committed_tables_are_what_collect_makes_and_the_docs_include_them()
     readme = (REPO / "README.md").read_text()
     copy = readme.split(run.TABLE_START, 1)[1].split(run.TABLE_END, 1)[0].strip()
     assert copy and copy in (run.RESULTS / "table.md").read_text()
+
+
+def test_a_long_cell_runs_in_segments_that_continue_from_its_checkpoint(bench):
+    """A 300-minute cell in a 150-minute window runs to 100k (the furthest segment end that fits: 200k would need
+    200), with total_steps of that segment; from a checkpoint at 100k the next window's segment ends at 200k, from
+    250k the rest fits whole; the segment's end is never the cell's record (collect waits for 300k)."""
+    (cell,) = cells(("td7", "ant", 0, 300))
+    part = run.fitting(cell, 150, {})
+    assert part.until == 100_000 and part == cell and part.label() == "td7 Ant-v5 seed 0 (to step 100000)"
+    assert "total_steps=100000" in part.command() and "resume=auto" in part.command()
+    checkpoints = cell.run_dir / "checkpoints"
+    checkpoints.mkdir(parents=True)
+    (checkpoints / "step_0000100000.pt").write_bytes(b"")
+    assert run.fitting(cell, 150, {}).until == 200_000
+    (checkpoints / "step_0000250000.pt").write_bytes(b"")
+    rest = run.fitting(cell, 150, {})
+    assert rest.until == run.STEPS and "total_steps=300000" in rest.command()
+    assert run.fitting(cells(("td7", "ant", 1, 300))[0], 90, {}) is None  # 100k needs 100 min

@@ -105,6 +105,20 @@ def test_a_second_process_on_the_same_directory_is_refused_while_the_first_runs(
     assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
 
 
+def test_a_finished_run_extended_by_resume_auto_is_the_uninterrupted_longer_run(finished_run, reference_600,
+                                                                               tmp_path):
+    """What the MuJoCo benchmark's segments rest on: a run that ended at its total_steps (400), continued with
+    resume=auto and total_steps=600, gives the 600-step run's eval.csv byte for byte and its losses."""
+    run = copy_run(finished_run, tmp_path / "run")
+    result = rl_train(*TINY, "total_steps=600", "resume=auto", f"hydra.run.dir={run}")
+    assert result.returncode == 0, result.stderr
+    assert "resuming from" in result.stdout
+    assert (run / "eval.csv").read_bytes() == (reference_600 / "eval.csv").read_bytes()
+    ours, uninterrupted = ([line.split(",")[:6] for line in (r / "train.csv").read_text().splitlines()]
+                           for r in (run, reference_600))
+    assert ours == uninterrupted  # step, updates, episodes, return, length, the critic loss
+
+
 def test_a_lock_left_by_a_dead_process_is_taken_over(tmp_path, reference_600):
     run = tmp_path / "run"
     run.mkdir()

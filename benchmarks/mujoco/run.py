@@ -10,9 +10,12 @@ Each queue row is one cell (algorithm, task, seed, extra overrides): one ``rl-tr
 algorithm's defaults, 10 deterministic eval episodes every 5k steps, one torch thread, ``resume=auto`` and a
 checkpoint every 10k steps, in its own run directory ``outputs/benchmark/mujoco/<name>/<env>_seed<N>`` (so a
 survived unfinished run continues where it stopped). ``--next`` skips every cell recorded under
-``results/runs/``, plans the rest in queue order onto two joblib jobs, keeps only those that finish within the
-minutes given at the measured rate, and starts a detached driver (its pid and log are in the sweep directory); a
-job whose runs end before the minutes are up takes the next pending cell that still fits in the time left.
+``results/runs/``, plans the rest in queue order onto two joblib jobs, keeps those that finish within the minutes
+given at the measured rate, and starts a detached driver (its pid and log are in the sweep directory); a job whose
+runs end before the minutes are up takes the next pending cell that still fits in the time left. A cell longer than
+the time left runs to the furthest multiple of 100k steps that fits (``total_steps`` of that segment) and continues
+from its checkpoint at the next ``--next`` wherever its run directory survived: exact resume makes the segments one
+run's numbers, and only a run at 300k is recorded.
 ``--collect`` merges: it adds or updates the records of finished local runs and never removes one, and builds the
 report and tables from the recorded CSVs only, so they do not depend on which runs this machine holds.
 """
@@ -32,7 +35,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -46,6 +49,9 @@ PAUSES = "pauses.csv"  # in SWEEP: one row per --pause and --unpause (event, epo
 STAMP = "%Y-%m-%d %H:%M:%S %Z"  # how run_cell writes a segment's start and end (local time)
 BIN = Path(sys.executable).parent
 STEPS = 300_000
+# a cell longer than the time left runs to the furthest multiple of this that fits, and continues later from its
+# checkpoint (resume=auto): the same numbers as one uninterrupted run
+SEGMENT = 100_000
 CHECKPOINT_EVERY = 10_000
 LEDGER_FIELDS = ("record", "name", "algo", "env_id", "seed", "steps", "final_return", "commits", "host", "cpus",
                  "python", "started", "finished", "wall_s", "running_s", "median_sps", "command")
@@ -107,6 +113,7 @@ class Cell:
     seed: int
     overrides: tuple[str, ...]
     minutes: float  # a guess at two jobs on two cores, used until a run of the same algorithm and task is measured
+    until: int = field(default=STEPS, compare=False)  # this run's last step: STEPS, or a segment's end
 
     @property
     def env_id(self) -> str:
@@ -122,11 +129,12 @@ class Cell:
 
     def command(self) -> list[str]:
         return [str(BIN / "rl-train"), f"algo={self.algo}", f"env={self.env}", f"seed={self.seed}", "threads=1",
-                f"total_steps={STEPS}", f"checkpoint.every={CHECKPOINT_EVERY}", "resume=auto",
+                f"total_steps={self.until}", f"checkpoint.every={CHECKPOINT_EVERY}", "resume=auto",
                 "log.progress=false", f"hydra.run.dir={self.run_dir}", *self.overrides]
 
     def label(self) -> str:
-        return f"{self.name} {self.env_id} seed {self.seed}"
+        segment = f" (to step {self.until})" if self.until < STEPS else ""
+        return f"{self.name} {self.env_id} seed {self.seed}{segment}"
 
 
 class QueueError(ValueError):
@@ -233,7 +241,7 @@ def estimated_minutes(cell: Cell, ledger: dict[str, dict[str, str]]) -> tuple[fl
     """(minutes left for the cell, where the rate came from): a local run of the same algorithm and task, else
     the recorded runs' median steps/s (those of this CPU kind; runs on another kind scaled by how fast each kind
     ran the queue against its guesses), else the queue's guess."""
-    left = STEPS - checkpoint_step(cell.run_dir)
+    left = max(0, cell.until - checkpoint_step(cell.run_dir))
     for run_dir in [cell.run_dir, *sorted((SWEEP / cell.name).glob(f"{cell.env}_seed*"))]:
         rate = learning_seconds_per_step(run_dir)
         if rate is not None:
@@ -274,20 +282,33 @@ def guess_scale(ledger: dict[str, dict[str, str]], host: str) -> tuple[float, in
     return (statistics.median(ratios), len(ratios)) if ratios else (1.0, 0)
 
 
+def fitting(cell: Cell, minutes: float, ledger: dict[str, dict[str, str]]) -> Cell | None:
+    """The cell to its last step if that fits in ``minutes``; else to the furthest SEGMENT boundary past its
+    checkpoint that fits (the rest continues later, from the checkpoint); None when not even the next one does."""
+    whole = replace(cell, until=STEPS)
+    if estimated_minutes(whole, ledger)[0] <= minutes:
+        return whole
+    start = checkpoint_step(cell.run_dir)
+    ends = range(start // SEGMENT * SEGMENT + SEGMENT, STEPS, SEGMENT)
+    parts = [replace(cell, until=end) for end in ends if estimated_minutes(replace(cell, until=end), ledger)[0]
+             <= minutes]
+    return parts[-1] if parts else None
+
+
 def plan(cells: list[Cell], minutes: float, jobs: int, ledger: dict[str, dict[str, str]]) -> list[list[Cell]]:
     """Cells in queue order onto ``jobs`` slots, each to the slot free first; a cell that would not finish within
-    ``minutes`` is left for later (a shorter one after it may still fit), and one that needs no run here (see
-    ``to_run``) is skipped."""
+    ``minutes`` runs to the furthest segment end that does (``fitting``), or, when none does, is left for later (a
+    shorter one after it may still fit); one that needs no run here (see ``to_run``) is skipped."""
     slots: list[list[Cell]] = [[] for _ in range(jobs)]
     busy = [0.0] * jobs
     for cell in cells:
         if not to_run(cell):
             continue
-        needed, _ = estimated_minutes(cell, ledger)
         slot = busy.index(min(busy))
-        if busy[slot] + needed <= minutes:
-            slots[slot].append(cell)
-            busy[slot] += needed
+        part = fitting(cell, minutes - busy[slot], ledger)
+        if part is not None:
+            slots[slot].append(part)
+            busy[slot] += estimated_minutes(part, ledger)[0]
     return [s for s in slots if s]
 
 
@@ -305,12 +326,12 @@ def to_run(cell: Cell) -> bool:
 
 def next_cell(cells: list[Cell], taken: set[Cell], minutes_left: float,
               ledger: dict[str, dict[str, str]]) -> Cell | None:
-    """The first cell in queue order that no job has taken, that needs a run (``to_run``) and that would finish
-    within ``minutes_left`` (as in ``plan``, a longer one is left for later and a shorter one after it may go
-    first)."""
+    """The first cell in queue order that no job has taken, that needs a run (``to_run``) and that finishes, or
+    reaches a segment's end, within ``minutes_left`` (``fitting``; as in ``plan``, one that cannot is left for
+    later and a shorter one after it may go first)."""
     for cell in cells:
-        if cell not in taken and to_run(cell) and estimated_minutes(cell, ledger)[0] <= minutes_left:
-            return cell
+        if cell not in taken and to_run(cell) and (part := fitting(cell, minutes_left, ledger)) is not None:
+            return part
     return None
 
 
@@ -503,7 +524,7 @@ def collect_local(cells: list[Cell]) -> list[str]:
         if not is_run_dir(cell.run_dir):
             continue
         run = read_run(cell.run_dir)
-        if run.status != "finished" or run.mixed:
+        if run.status != "finished" or run.mixed or run.last_step < STEPS:  # a segment's end is not the cell's
             continue
         text = (cell.run_dir / "eval.csv").read_text()
         if cell.record.is_file() and cell.record.read_text() != text:
