@@ -393,7 +393,7 @@ def test_a_second_ctrl_c_during_the_final_checkpoint_leaves_only_complete_files(
     assert not _temp_files(checkpoints)
     last = load(checkpoints / "last.pt")
     step = last["counters"]["step"]
-    assert step > 10000  # the stop's own checkpoint, whole
+    assert step >= 10000  # the stop's own checkpoint, whole (at 10000 itself when the first SIGINT came in that step)
     resumed = rl_train(*args, f"total_steps={step + 200}", "resume=auto")
     assert resumed.returncode == 0, resumed.stderr
 
