@@ -275,15 +275,18 @@ def test_a_run_killed_with_its_group_and_resumed_leaves_every_row_in_each_tracke
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
     proc = subprocess.Popen([str(RL_TRAIN), *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)
+    client = mlflow_client.MlflowClient(tracking_uri=uri)
     deadline = time.monotonic() + 180
     while not (list((run_dir / "checkpoints").glob("step_*.pt")) and 400 in _steps(run_dir / "train.csv")):
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
         time.sleep(0.05)
+    (mlrun,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
+    # the train row at 400 goes to the CSV first, then to the trackers: kill once MLflow holds it (past step_300.pt)
+    while 400 not in {m.step for m in client.get_metric_history(mlrun.info.run_id, "perf/sps")}:
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
+        time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    client = mlflow_client.MlflowClient(tracking_uri=uri)
-    (mlrun,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
-    assert 400 in {m.step for m in client.get_metric_history(mlrun.info.run_id, "perf/sps")}  # past step_300.pt
 
     resumed = run_cli([*args, "resume=auto"], cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
