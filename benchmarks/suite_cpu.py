@@ -8,6 +8,7 @@ runs), the figure per test file and the costliest tests.
     python benchmarks/suite_cpu.py                    # the whole suite, as make test runs it
     python benchmarks/suite_cpu.py -m "not slow"      # any pytest arguments
     python benchmarks/suite_cpu.py --save rows.json   # also keep every test's figure (first argument only)
+    python benchmarks/suite_cpu.py --costs tests/cpu_seconds.json   # renew the figures the test order uses
 
 It also prints the wall time and how busy the cores were (CPU seconds over wall time times cores): a suite that
 leaves the cores idle (tests that sleep or wait) gains from more workers, a busy one only from cheaper tests.
@@ -71,11 +72,15 @@ def summary(rows: list[dict], wall_s: float, cores: int, top: int = 25) -> str:
 def main() -> int:
     repo = Path(__file__).resolve().parent.parent
     args = sys.argv[1:]
-    save = None
-    if args[:1] == ["--save"]:
+    save = costs = None
+    if args[:1] in (["--save"], ["--costs"]):
         if len(args) < 2:
-            sys.exit("suite_cpu.py: --save needs a file path, e.g. --save rows.json")
-        save, args = Path(args[1]), args[2:]
+            sys.exit(f"suite_cpu.py: {args[0]} needs a file path, e.g. {args[0]} rows.json")
+        if args[0] == "--save":
+            save = Path(args[1])
+        else:
+            costs = Path(args[1])
+        args = args[2:]
     with tempfile.TemporaryDirectory(prefix="suite_cpu_") as out:
         env = {**os.environ, OUT_ENV: out, "PYTHONPATH": os.pathsep.join(
             [str(Path(__file__).parent), *filter(None, [os.environ.get("PYTHONPATH")])])}
@@ -88,6 +93,9 @@ def main() -> int:
         rows = [json.loads(line) for path in Path(out).glob("worker_*.jsonl") for line in path.open()]
     if save:
         save.write_text(json.dumps(rows, indent=0) + "\n")
+    if costs:  # tests/schedule.py deals the tests between the xdist workers by these
+        costs.write_text(json.dumps({r["test"]: round(r["cpu_s"], 1) for r in sorted(rows, key=lambda r: r["test"])},
+                                    indent=0) + "\n")
     print(summary(rows, wall_s, os.cpu_count() or 1))
     return code
 

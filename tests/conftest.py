@@ -145,11 +145,11 @@ def report_cli(*args: str) -> CliResult:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Longest first: the learning runs, then the other slow tests, then the rest, so that under pytest-xdist no
-    worker starts a minutes-long run while the other has nothing left to do."""
-    def rank(item: pytest.Item) -> int:
-        if item.get_closest_marker("slow") is None:
-            return 2
-        return 0 if item.path.name == "test_learning.py" else 1
+    """Costliest first, dealt so that each pytest-xdist worker's first share costs about the same
+    (tests/schedule.py): no worker runs the minutes-long learning runs one after another while the other has
+    nothing left to do. The one-step TD3 run's two users stay together (they share it through a file lock)."""
+    from tests.schedule import load_costs, order
 
-    items.sort(key=rank)
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    items[:] = order(items, load_costs(), workers, is_slow=lambda item: item.get_closest_marker("slow") is not None,
+                     group=lambda item: "one_step_td3" if "one_step_td3" in item.fixturenames else None)
