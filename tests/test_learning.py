@@ -2,20 +2,23 @@
 
 References measured with Stable-Baselines3 under the same settings on this kind of machine: TD3 -171 and DDPG -156
 on Pendulum-v1 after 10k steps; TD3 holds InvertedPendulum-v5 at 1000 from 30k steps (seeds 0 and 1).
-rl_cli's quick start (experiment=quickstart) reaches 1000 by 35k steps on seeds 0-4.
-SAC on Pendulum-v1 after 10k steps, checked by hand for seeds 0, 1 and 2 (-110, -132, -120; the test runs seed 0):
-rl-train algo=sac env=pendulum seed=<s> total_steps=10000 learning_starts=1000 eval.every=10000 eval.episodes=10.
+rl_cli's quick start (experiment=quickstart) reaches 1000 by 22.5k steps and holds it to 30k on seeds 0-4.
+Each case is one command, e.g. for SAC: rl-train algo=sac env=pendulum seed=<s> total_steps=10000
+learning_starts=1000 eval.every=10000 eval.episodes=10 'network.hidden_sizes=[64,64]' (the test runs seed 0).
 
 They run in the pytest process (an xdist worker, beside the other tests) with torch's default thread count, which
 since issue 20 changes no number (rl_cli/training/threads.py); the CPU kind does (AVX2 or AVX-512 kernels give
 other last bits, tests/reference/README.md), so each run is a different draw on another kind of machine and the
 thresholds keep a margin for that.
 
-They keep the default 256-256 networks although these runs are about 40% of make test's CPU time: 64-64 networks ran
-2.5-3x faster but learned less reliably within the same budgets (hand-checked on an AMD EPYC, 2026-12-17, seeds 0-2
-unless said): the quick start's seed 1 ended at 85 (seed 0 first reached 1000 at 30k instead of 25k); Pendulum
-10k TD3 -113 / -135 / -641, DDPG -113 / -998 / -123, SAC -112 / -135 / -122, TD3 n_step=3 -375 / -142 / -132, and
-one-step TD3's -113 on seed 0 would leave the n-step test nothing to tell apart.
+Where a cheaper setting learned as reliably, a case uses it (hand-checked on the AVX2 AMD EPYC, 2026-12-22, 10k
+steps, seeds 0-2; these runs are most of make test's CPU time): DDPG with batch 64 (-112 / -133 / -122; 4.7 CPU ms
+per update against 7.6 at 256) and SAC with 64-64 networks (-112 / -135 / -122; 4.1 against 12.6 ms).
+The others keep their defaults because the cheaper settings did not hold: with 64-64 networks TD3 reached
+-113 / -135 / -641, DDPG -113 / -998 / -123 and TD3 n_step=3 -375 / -142 / -132; with batch 64 SAC fell to -397
+on seed 0 (from -111 a step before), TD7 reached -367 at 5k on seed 0, and one-step TD3's -112 on seed 0 would
+leave the n-step test nothing to tell apart; TD7 with 64-wide layers held a -660 policy checkpoint from 4k to 10k
+steps on seed 2. The quick start's cheaper preset is its own (conf/experiment/quickstart.yaml).
 """
 
 from __future__ import annotations
@@ -36,15 +39,15 @@ PENDULUM = ["env=pendulum", "seed=0", "total_steps=10000", "learning_starts=1000
 
 # the longest run first: under pytest-xdist it then overlaps the rest of the suite (conftest orders slow first)
 def test_quickstart_solves_inverted_pendulum(tmp_path):
-    """make train's preset as it is (35k steps, updates from step 256): seeds 0-4 ended at 1000 on the Intel
-    machine and, with the current code, on an AMD EPYC (first reached at 22.5k-35k steps; seed 0 at 25k there,
-    holding it to the end); the test runs seed 0 and asks for the solved return at the end, less a margin of one
-    early fall in ten episodes for another CPU's rounding."""
+    """make train's preset as it is (30k steps, the TD3 paper's learning rate and batch, updates from step 256):
+    on an AMD EPYC (AVX2) seeds 0-4 first reached 1000 at 15k-22.5k steps and held it to 30k (seed 0 at 17.5k);
+    the test runs seed 0 and asks for the solved return at the end, less a margin of one early fall in ten
+    episodes for another CPU's rounding."""
     cfg = compose_cfg(["experiment=quickstart", "seed=0", "log.progress=false"])
     final = train(cfg, run_dir=tmp_path)
     rows = (tmp_path / "eval.csv").read_text().splitlines()[1:]
     returns = [float(row.split(",")[2]) for row in rows]
-    assert int(rows[-1].split(",")[0]) == 35000
+    assert int(rows[-1].split(",")[0]) == 30000
     assert final >= 900, f"TD3 on InvertedPendulum-v5 eval returns: {returns}"
 
 
@@ -68,6 +71,8 @@ def one_step_td3(tmp_path_factory, worker_id) -> float:
 # (10k steps: -111 on seed 0). Its policy checkpoints evaluate the best assessed policy, so a lucky early episode
 # can hold the checkpoint for a while (seed 0 kept one policy from 4k to 8k steps).
 STEPS = {"td7": 5000}
+# the cheaper settings of the module docstring
+SETTINGS = {"ddpg": ["algo.batch_size=64"], "sac": ["network.hidden_sizes=[64,64]"]}
 
 
 @pytest.mark.parametrize("algo", algo_options())
@@ -77,7 +82,8 @@ def test_pendulum_10k_steps(algo, tmp_path, request):
         final = request.getfixturevalue("one_step_td3")
     else:
         budget = [o for o in PENDULUM if not o.startswith(("total_steps=", "eval.every="))]
-        cfg = compose_cfg([*budget, f"total_steps={steps}", f"eval.every={steps}", f"algo={algo}"])
+        cfg = compose_cfg([*budget, f"total_steps={steps}", f"eval.every={steps}", f"algo={algo}",
+                           *SETTINGS.get(algo, [])])
         final = train(cfg, run_dir=tmp_path)
     assert final >= -250, f"{algo} on Pendulum-v1 reached {final:.1f} after {steps} steps"
 
