@@ -47,8 +47,9 @@ SWITCHES = {
 # make test-fast runs the cheapest case that catches the several-envs finding on AVX2 (acting without
 # threads.on_one_thread fails it at 3 threads there: checked 2026-12-17; 27 s against the SAC case's 85); make test all
 FAST = {"ddpg-envs3-norm-scale"}
-# every other registered algorithm with its defaults (make test)
-SWITCHES.update({f"{a}-defaults": [f"algo={a}"] for a in algo_options()
+# every other registered algorithm with its defaults (make test), its updates from step 500: TD7's 300 updates
+# (made at the episode ends 600 and 800) include a target copy, at 250; from step 300 its case cost 92 CPU s
+SWITCHES.update({f"{a}-defaults": [f"algo={a}", "learning_starts=500"] for a in algo_options()
                  if not any(f"algo={a}" in switches for switches in SWITCHES.values())})
 
 
