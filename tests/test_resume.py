@@ -21,15 +21,15 @@ BASE = ["total_steps=900", "learning_starts=200", "algo.batch_size=64", "eval.ev
         "log.every=100", "checkpoint.every=300", "log.progress=false", "threads=1"]
 CASES = {
     "td3-gaussian": ["env=pendulum", "algo=td3", "noise=gaussian"],
-    "ddpg-ou": ["env=pendulum", "algo=ddpg", "noise=ou"],
-    "td3-ou-3envs": ["env=pendulum", "algo=td3", "noise=ou", "env.num_envs=3"],
+    # switches that bring their own state share a case (each case runs three processes): OU's noise state with
+    # several envs and n-step windows; with DDPG, updates owed to an episode's end when the kill lands mid-episode
+    # (checkpoints at 300 and 600 of 200-step episodes)
+    "ddpg-ou-episode-updates": ["env=pendulum", "algo=ddpg", "noise=ou", "update_schedule=episode"],
+    "td3-ou-3envs-nstep3": ["env=pendulum", "algo=td3", "noise=ou", "env.num_envs=3", "algo.n_step=3"],
     "td3-hopper-mujoco": ["env=hopper", "algo=td3", "noise=gaussian"],
     "sac-pendulum": ["env=pendulum", "algo=sac"],
     # 64-64: bf16 is emulated on CPUs without bf16 units (AVX2), where a 256-256 run took 32 CPU-s alone here and this 6
     "td3-bf16": ["env=pendulum", "algo=td3", "precision=bf16", "network.hidden_sizes=[64,64]"],
-    "td3-nstep3": ["env=pendulum", "algo=td3", "noise=gaussian", "algo.n_step=3"],
-    # the kill lands mid-episode with updates owed to its end (checkpoints at 300 and 600 of 200-step episodes)
-    "td3-episode-updates": ["env=pendulum", "algo=td3", "update_schedule=episode"],
 }
 # every other registered algorithm on Pendulum with its defaults
 CASES.update({f"{a}-pendulum": ["env=pendulum", f"algo={a}"] for a in algo_options()
