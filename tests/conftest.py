@@ -144,12 +144,25 @@ def report_cli(*args: str) -> CliResult:
 
 
 
+def shared_fixture(item: pytest.Item) -> str | None:
+    """The suite's own module- or session-scoped fixture that ``item`` uses, if any: its users must run one after
+    another on one worker, or each worker (and each return to the module) makes the fixture again."""
+    for name in item.fixturenames:
+        definitions = item._fixtureinfo.name2fixturedefs.get(name)
+        if not definitions or definitions[-1].scope == "function" or not definitions[-1].baseid.startswith("tests"):
+            continue  # function-scoped, or pytest's and plugins' own (tmp_path_factory, worker_id)
+        fixture = definitions[-1]
+        return fixture.baseid if fixture.scope == "module" else f"{fixture.baseid}::{name}"
+    return None
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Costliest first, dealt so that each pytest-xdist worker's first share costs about the same
     (tests/schedule.py): no worker runs the minutes-long learning runs one after another while the other has
-    nothing left to do. The one-step TD3 run's two users stay together (they share it through a file lock)."""
+    nothing left to do. The users of a shared fixture stay together (the one-step TD3 run's two, through a file
+    lock; each module's own)."""
     from tests.schedule import load_costs, order
 
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     items[:] = order(items, load_costs(), workers, is_slow=lambda item: item.get_closest_marker("slow") is not None,
-                     group=lambda item: "one_step_td3" if "one_step_td3" in item.fixturenames else None)
+                     group=shared_fixture)
