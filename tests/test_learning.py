@@ -12,13 +12,14 @@ other last bits, tests/reference/README.md), so each run is a different draw on 
 thresholds keep a margin for that.
 
 Where a cheaper setting learned as reliably, a case uses it (hand-checked on the AVX2 AMD EPYC, 2026-12-22, 10k
-steps, seeds 0-2; these runs are most of make test's CPU time): DDPG with batch 64 (-112 / -133 / -122; 4.7 CPU ms
-per update against 7.6 at 256) and SAC with 64-64 networks (-112 / -135 / -122; 4.1 against 12.6 ms).
-The others keep their defaults because the cheaper settings did not hold: with 64-64 networks TD3 reached
--113 / -135 / -641, DDPG -113 / -998 / -123 and TD3 n_step=3 -375 / -142 / -132; with batch 64 SAC fell to -397
-on seed 0 (from -111 a step before), TD7 reached -367 at 5k on seed 0, and one-step TD3's -112 on seed 0 would
-leave the n-step test nothing to tell apart; TD7 with 64-wide layers held a -660 policy checkpoint from 4k to 10k
-steps on seed 2. The quick start's cheaper preset is its own (conf/experiment/quickstart.yaml).
+steps, seeds 0-2; these runs are most of make test's CPU time): TD3 with batch 64 (-112 / -136 / -137; 3.8 CPU ms
+per update against 8.3-9.5 at 256), TD3 n_step=3 with it (-110 / -133 / -122), DDPG with batch 64 (-112 / -133 /
+-122; 4.7 against 7.6 ms) and SAC with 64-64 networks (-112 / -135 / -122; 4.1 against 12.6 ms). TD7 keeps its
+defaults because neither cheaper setting held: with batch 64 it reached -367 at 5k on seed 0, with 64-wide layers
+it held a -660 policy checkpoint from 4k to 10k steps on seed 2. Nor did the others' alternatives: with 64-64
+networks TD3 reached -113 / -135 / -641, DDPG -113 / -998 / -123 and TD3 n_step=3 -375 / -142 / -132; with batch 64
+SAC fell to -397 on seed 0 (from -111 a step before). The quick start's cheaper preset is its own
+(conf/experiment/quickstart.yaml).
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ def one_step_td3(tmp_path_factory, worker_id) -> float:
     with open(root / "td3_pendulum_10k.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not (root / "td3_pendulum_10k.final").exists():
-            final = train(compose_cfg([*PENDULUM, "algo=td3"]), run_dir=run)
+            final = train(compose_cfg([*PENDULUM, "algo=td3", *SETTINGS["td3"]]), run_dir=run)
             (root / "td3_pendulum_10k.final").write_text(repr(final))
         return float((root / "td3_pendulum_10k.final").read_text())
 
@@ -72,7 +73,7 @@ def one_step_td3(tmp_path_factory, worker_id) -> float:
 # can hold the checkpoint for a while (seed 0 kept one policy from 4k to 8k steps).
 STEPS = {"td7": 5000}
 # the cheaper settings of the module docstring
-SETTINGS = {"ddpg": ["algo.batch_size=64"], "sac": ["network.hidden_sizes=[64,64]"]}
+SETTINGS = {"td3": ["algo.batch_size=64"], "ddpg": ["algo.batch_size=64"], "sac": ["network.hidden_sizes=[64,64]"]}
 
 
 @pytest.mark.parametrize("algo", algo_options())
@@ -89,9 +90,11 @@ def test_pendulum_10k_steps(algo, tmp_path, request):
 
 
 def test_td3_n_step_3_pendulum_10k_steps(one_step_td3, tmp_path):
-    """3-step returns (algo.n_step=3), checked by hand for seeds 0, 1 and 2: -112, -133, -120, where one-step TD3
-    reaches -202 on seed 0. Compared with the one-step run of the same seed in the same session: an n-step path
-    that fell back to one step would give that run's numbers exactly, and one that learns no better fails too."""
-    final = train(compose_cfg([*PENDULUM, "algo=td3", "algo.n_step=3"]), run_dir=tmp_path)
+    """3-step returns (algo.n_step=3) at TD3's case's batch 64, checked by hand for seeds 0, 1 and 2: -110, -133,
+    -122 (one-step: -112, -136, -137). Compared with the one-step run of the same seed in the same session: an
+    n-step path that fell back to one step would give that run's numbers exactly. (The window's sums and
+    bootstraps are checked term by term in tests/test_nstep.py; at batch 256 n-step's -112 against one-step's
+    -202 on seed 0 was one lucky seed, not a margin to test: seed 1 gave -133 against -135.)"""
+    final = train(compose_cfg([*PENDULUM, "algo=td3", *SETTINGS["td3"], "algo.n_step=3"]), run_dir=tmp_path)
     assert final >= -180, f"TD3 with algo.n_step=3 on Pendulum-v1 reached {final:.1f} after 10k steps"
-    assert final > one_step_td3, f"n-step {final:.1f} against one-step {one_step_td3:.1f} on the same seed"
+    assert final != one_step_td3, f"n-step {final!r} is one-step's {one_step_td3!r}: it fell back to one step"

@@ -47,10 +47,13 @@ SWITCHES = {
 # make test-fast runs the cheapest case that catches the several-envs finding on AVX2 (acting without
 # threads.on_one_thread fails it at 3 threads there: checked 2026-12-17; 27 s against the SAC case's 85); make test all
 FAST = {"ddpg-envs3-norm-scale"}
-# every other registered algorithm with its defaults (make test), its updates from step 500: TD7's 300 updates
-# (made at the episode ends 600 and 800) include a target copy, at 250; from step 300 its case cost 92 CPU s
-SWITCHES.update({f"{a}-defaults": [f"algo={a}", "learning_starts=500"] for a in algo_options()
+# every other registered algorithm with its defaults (make test)
+SWITCHES.update({f"{a}-defaults": [f"algo={a}"] for a in algo_options()
                  if not any(f"algo={a}" in switches for switches in SWITCHES.values())})
+# the cases' updates start at step 500, not SHORT's 300: 300 updates per env are as telling as 500 (the first
+# differing bit carries on to the end), TD7's (made at the episode ends 600 and 800) include a target copy, at 250,
+# and the actor still acts for 300 steps; from step 300 the TD7 case cost 92 CPU s and the SAC one 59
+SWITCH_START = "learning_starts=500"
 
 
 def losses(path: Path) -> list[dict[str, str]]:
@@ -184,7 +187,7 @@ def test_acting_runs_on_one_thread_and_the_count_comes_back():
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=() if n in FAST else pytest.mark.slow) for n in SWITCHES])
 def test_same_numbers_at_one_two_and_three_threads(name, tmp_path):
-    runs = [run(tmp_path / f"t{t}", *SWITCHES[name], f"threads={t}") for t in (1, 2, 3)]
+    runs = [run(tmp_path / f"t{t}", SWITCH_START, *SWITCHES[name], f"threads={t}") for t in (1, 2, 3)]
     reference = (runs[0] / "eval.csv").read_bytes()
     assert len(reference.splitlines()) == 3  # header, steps 400 and 800
     for other in runs[1:]:
