@@ -15,7 +15,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from rl_cli.commands.train import train
 from rl_cli.rundir.checkpoint import FORMAT, Checkpointer, CheckpointError, load
 
-from .conftest import RL_TRAIN, TINY, algo_options, compose_cfg, run_cli, train_cli
+from .conftest import RL_TRAIN, TINY, algo_options, compose_cfg, train_cli
 
 BASE = ["total_steps=900", "learning_starts=200", "algo.batch_size=64", "eval.every=300", "eval.episodes=2",
         "log.every=100", "checkpoint.every=300", "log.progress=false", "threads=1"]
@@ -67,9 +67,10 @@ FAST_CASES = {"td3-gaussian"}
 @pytest.mark.parametrize("case", [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
                                   for c in sorted(CASES)])
 def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
+    """The killed run is a real process; the resume and the uninterrupted reference run through rl-train's entry
+    in this process (each new process would cost a torch import: most of a case's CPU time)."""
     args = [*BASE, *CASES[case]]
     ref, cut = tmp_path / "ref", tmp_path / "cut"
-    reference = start([*args, f"hydra.run.dir={ref}"])  # runs beside the interrupted one (one thread each)
     proc = start([*args, f"hydra.run.dir={cut}"])
     wait_for_checkpoint(cut, proc)
     time.sleep(0.3)  # somewhere after the checkpoint, mid-step
@@ -79,10 +80,11 @@ def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
     total = int([a for a in args if a.startswith("total_steps=")][-1].split("=")[1])
     assert int(column(cut / "eval.csv")[-1]) < total  # really cut short before the end
 
-    resumed = run_cli([*args, f"hydra.run.dir={cut}", "resume=auto"], cwd=tmp_path)
+    resumed = train_cli(*args, f"hydra.run.dir={cut}", "resume=auto")
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming from" in resumed.stdout
-    assert reference.wait(timeout=300) == 0, reference.communicate()
+    reference = train_cli(*args, f"hydra.run.dir={ref}")
+    assert reference.returncode == 0, reference.stderr
     assert (cut / "eval.csv").read_bytes() == (ref / "eval.csv").read_bytes()
     assert column(cut / "train.csv") == column(ref / "train.csv")  # no duplicate or missing rows
     assert column(cut / "train.csv", 5) == column(ref / "train.csv", 5)  # same critic losses
@@ -101,7 +103,6 @@ def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
 def test_signal_writes_checkpoint_and_exits_cleanly_then_resumes_exactly(signum, tmp_path):
     args = [*BASE, "env=pendulum"]
     ref, cut = tmp_path / "ref", tmp_path / "cut"
-    reference = start([*args, f"hydra.run.dir={ref}"])
     proc = start([*args, f"hydra.run.dir={cut}"])
     wait_for_checkpoint(cut, proc)
     proc.send_signal(signum)
@@ -111,9 +112,9 @@ def test_signal_writes_checkpoint_and_exits_cleanly_then_resumes_exactly(signum,
     step = int(err.split(" at step ")[1].split(";")[0])
     assert load(cut / "checkpoints" / "last.pt")["counters"]["step"] == step
     assert column(cut / "eval.csv")[-1] == str(step // 300 * 300)
-    resumed = run_cli([*args, f"hydra.run.dir={cut}", "resume=auto"], cwd=tmp_path)
+    resumed = train_cli(*args, f"hydra.run.dir={cut}", "resume=auto")  # as in the SIGKILL case: in this process
     assert resumed.returncode == 0, resumed.stderr
-    assert reference.wait(timeout=300) == 0
+    assert train_cli(*args, f"hydra.run.dir={ref}").returncode == 0
     assert (cut / "eval.csv").read_bytes() == (ref / "eval.csv").read_bytes()
 
 
