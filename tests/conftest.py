@@ -156,6 +156,7 @@ def shared_fixture(item: pytest.Item) -> str | None:
     return None
 
 
+@pytest.hookimpl(trylast=True)  # after -m and -k have deselected: deal only the tests that will run
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Costliest first, dealt so that each pytest-xdist worker's first share costs about the same
     (tests/schedule.py): no worker runs the minutes-long learning runs one after another while the other has
