@@ -17,8 +17,15 @@ import pytest
 
 from .conftest import RL_TRAIN, TINY, compose_cfg, run_cli, train_cli
 
-wandb_pb2 = pytest.importorskip("wandb.proto.wandb_internal_pb2")
-mlflow_client = pytest.importorskip("mlflow.tracking")
+
+def wandb_pb2():
+    """wandb's protobuf schema, imported when a case needs it (at collection it cost each xdist worker ~2 s)."""
+    return pytest.importorskip("wandb.proto.wandb_internal_pb2")
+
+
+def mlflow_client():
+    """MLflow's client module, imported when a case needs it."""
+    return pytest.importorskip("mlflow.tracking")
 
 # InvertedPendulum renders offscreen through MuJoCo (Pendulum would need pygame), so the eval video is recorded too
 TRACKED = [o for o in TINY if not o.startswith("env=")] + ["env=inverted_pendulum", "logger=many",
@@ -43,7 +50,7 @@ def wandb_records(path: Path) -> list:
         chunk += data[pos + 7:pos + 7 + length]
         pos += 7 + length
         if kind in (1, 4):  # a full record, or the last piece of one
-            record = wandb_pb2.Record()
+            record = wandb_pb2().Record()
             record.ParseFromString(chunk)
             records.append(record)
             chunk = b""
@@ -104,7 +111,7 @@ def test_a_sweep_logs_to_wandb_and_mlflow_one_group_and_experiment(tmp_path):
 
     runs = [wandb_run(job) for job in jobs]
     assert {r["group"] for r in runs} == {"my_sweep"} and len({r["id"] for r in runs}) == 2
-    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    client = mlflow_client().MlflowClient(tracking_uri=uri)
     experiment = client.get_experiment_by_name("my_sweep")
     assert experiment is not None
     mlruns = {r.info.run_name: r for r in client.search_runs([experiment.experiment_id])}
@@ -147,7 +154,7 @@ def test_a_single_run_uses_the_default_mlflow_experiment_and_no_wandb_group(tmp_
     assert result.returncode == 0, result.stderr[-3000:]
     wb = wandb_run(run_dir)
     assert wb["group"] == "" and wb["project"] == "rl_cli" and wb["exit"] == 0
-    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    client = mlflow_client().MlflowClient(tracking_uri=uri)
     (run,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
     assert run.info.run_name == "run" and run.info.status == "FINISHED"
     final = float(eval_rows(run_dir)[-1]["return_mean"])
@@ -193,7 +200,7 @@ def test_a_resumed_run_continues_its_mlflow_run(tmp_path):
     assert first.returncode == 0, first.stderr[-2000:]
     again = train_cli(*[a for a in args if not a.startswith("total_steps=")], "total_steps=600", "resume=auto")
     assert again.returncode == 0, again.stderr[-2000:]
-    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    client = mlflow_client().MlflowClient(tracking_uri=uri)
     (run,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
     assert json.loads((run_dir / "trackers.json").read_text()) == {"mlflow": run.info.run_id}
     history = client.get_metric_history(run.info.run_id, "eval/return_mean")
@@ -239,7 +246,7 @@ def test_mlflow_tracking_uri_in_the_environment_is_taken_like_the_config_key(tmp
     monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
     result = train_cli(*TINY, "logger=mlflow", f"hydra.run.dir={tmp_path / 'run'}")
     assert result.returncode == 0, result.stderr[-2000:]
-    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    client = mlflow_client().MlflowClient(tracking_uri=uri)
     (run,) = client.search_runs([client.get_experiment_by_name("rl_cli").experiment_id])
     assert [m.step for m in client.get_metric_history(run.info.run_id, "eval/return_mean")] == [200, 400]
 
@@ -275,7 +282,7 @@ def test_a_run_killed_with_its_group_and_resumed_leaves_every_row_in_each_tracke
     env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
     proc = subprocess.Popen([str(RL_TRAIN), *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)
-    client = mlflow_client.MlflowClient(tracking_uri=uri)
+    client = mlflow_client().MlflowClient(tracking_uri=uri)
     deadline = time.monotonic() + 180
     while not (list((run_dir / "checkpoints").glob("step_*.pt")) and 400 in _steps(run_dir / "train.csv")):
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[1][-2000:]
