@@ -27,6 +27,7 @@ def mlflow_client():
     """MLflow's client module, imported when a case needs it."""
     return pytest.importorskip("mlflow.tracking")
 
+
 # InvertedPendulum renders offscreen through MuJoCo (Pendulum would need pygame), so the eval video is recorded too
 TRACKED = [o for o in TINY if not o.startswith("env=")] + ["env=inverted_pendulum", "logger=many",
                                                           "eval.record_video=true", "eval.video_size=32"]
