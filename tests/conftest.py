@@ -143,6 +143,13 @@ def report_cli(*args: str) -> CliResult:
     return run_in_process(lambda: cli(), "rl-report", args)
 
 
+def export_cli(*args: str) -> CliResult:
+    """rl-export's console entry, in this process."""
+    from rl_cli.commands.export import cli
+
+    return run_in_process(lambda: cli(), "rl-export", args)
+
+
 
 def shared_fixture(item: pytest.Item) -> str | None:
     """The suite's own module- or session-scoped fixture that ``item`` uses, if any: its users must run one after

@@ -21,7 +21,7 @@ from rl_cli.training.build import build_policy
 from rl_cli.training.envs import make_env
 
 from .asym_env import HIGH, LOW
-from .conftest import REPO, algo_options, eval_cli, run_cli, run_in_process, train_cli
+from .conftest import REPO, algo_options, eval_cli, export_cli, run_cli, train_cli
 
 ENV_ID = "tests.asym_env:AsymmetricBounds-v0"
 RUN = ["env=pendulum", f"env.id={ENV_ID}", "total_steps=300", "learning_starts=100", "algo.batch_size=32",
@@ -32,13 +32,6 @@ FAST = {("td3", True), ("sac", False)}
 CASES = [pytest.param(algo, norm, marks=() if (algo, norm) in FAST else pytest.mark.slow)
          for algo in algo_options() for norm in (False, True)]
 RL_EXPORT = Path(sys.executable).parent / "rl-export"
-
-
-def export_cli(*args: str):
-    """rl-export's console entry, in this process; test_rl_export_in_a_real_process runs the installed command."""
-    from rl_cli.commands.export import cli
-
-    return run_in_process(lambda: cli(), "rl-export", args)
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -50,9 +50,10 @@ FAST = {"ddpg-envs3-norm-scale"}
 # every other registered algorithm with its defaults (make test)
 SWITCHES.update({f"{a}-defaults": [f"algo={a}"] for a in algo_options()
                  if not any(f"algo={a}" in switches for switches in SWITCHES.values())})
-# the cases' updates start at step 500, not SHORT's 300: 300 updates per env are as telling as 500 (the first
-# differing bit carries on to the end), TD7's (made at the episode ends 600 and 800) include a target copy, at 250,
-# and the actor still acts for 300 steps; from step 300 the TD7 case cost 92 CPU s and the SAC one 59
+# these cases' updates (and the mid-run change's) start at step 500, not SHORT's 300: 300 updates per env are as
+# telling as 500 (the first differing bit carries on to the end), TD7's (made at the episode ends 600 and 800)
+# include a target copy, at 250, and the actor still acts for 300 steps; from step 300 the TD7 case cost 92 CPU s
+# and the SAC one 59
 SWITCH_START = "learning_starts=500"
 
 
@@ -213,8 +214,9 @@ def test_a_run_whose_thread_count_changes_midway_gives_the_same_numbers(tmp_path
     from rl_cli.training.build import build
     from rl_cli.training.loop import train_loop
 
-    fixed = run(tmp_path / "fixed", "algo=td3", "threads=2", "network.layer_norm=true", "algo.grad_clip_norm=0.5")
-    cfg = compose_cfg([*SHORT, "algo=td3", "network.layer_norm=true", "algo.grad_clip_norm=0.5"])
+    switches = [SWITCH_START, "algo=td3", "network.layer_norm=true", "algo.grad_clip_norm=0.5"]
+    fixed = run(tmp_path / "fixed", *switches, "threads=2")
+    cfg = compose_cfg([*SHORT, *switches])
     moving = tmp_path / "moving"
     moving.mkdir()
     components, settings = build(cfg, moving)

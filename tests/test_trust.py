@@ -19,7 +19,7 @@ import torch
 from rl_cli.rundir.checkpoint import CHECKSUM_KEY, FORMAT, load
 from rl_cli.rundir.directory import LOCK_NAME, RunDirLock, cut_csv
 
-from .conftest import REPO, TINY, compose_cfg, eval_cli, report_cli, train_cli
+from .conftest import REPO, TINY, compose_cfg, eval_cli, export_cli, report_cli, train_cli
 
 rl_train, rl_eval, rl_report = train_cli, eval_cli, report_cli
 
@@ -351,9 +351,10 @@ def test_a_full_disk_under_rl_report_and_rl_export_names_the_file_and_the_retry_
         assert not target.exists() and not list(target.parent.glob(f".{target.name}*")), line
     assert sorted(p.name for p in sweep.iterdir()) == ["run"]  # nothing cut short: the retry is not refused
     (sweep / "curves.png").write_bytes(b"")  # as an older rl-report cut short left it: empty, so replaceable
-    for command, target in ((report, sweep / "curves.png"), (export, tmp_path / "p.pt")):
-        result = subprocess.run(command, capture_output=True, text=True, timeout=300)
-        assert result.returncode == 0 and target.stat().st_size > 20_000, result.stderr
+    # the retries, without a limit, through the same entries in this process
+    for entry, command, target in ((report_cli, report, sweep / "curves.png"), (export_cli, export, tmp_path / "p.pt")):
+        retry = entry(*command[1:])
+        assert retry.returncode == 0 and target.stat().st_size > 20_000, retry.stderr
 
 
 def _temp_files(directory: Path) -> list[str]:
