@@ -6,7 +6,6 @@ import csv
 
 import numpy as np
 import pytest
-from scipy.stats import mannwhitneyu
 
 from rl_cli.analysis.aggregate import (
     improvement_ci,
@@ -32,6 +31,8 @@ def test_probability_of_improvement_by_hand():
     # the Mann-Whitney U statistic over N K, as rliable computes it, on random runs with ties
     rng = np.random.default_rng(0)
     u, v = rng.integers(0, 5, size=7).astype(float), rng.integers(0, 5, size=4).astype(float)
+    from scipy.stats import mannwhitneyu  # here, not at collection (a second of each xdist worker's start)
+
     assert task_improvement(u, v) == pytest.approx(mannwhitneyu(u, v).statistic / (7 * 4))
     # a task only one variant ran is left out
     assert probability_of_improvement({**x, "c": np.array([100.0])}, y) == pytest.approx(7 / 12)

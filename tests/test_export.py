@@ -10,7 +10,6 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-import onnxruntime
 import pytest
 import torch
 
@@ -92,6 +91,8 @@ def test_exported_policy_gives_rl_evals_actions(runs, algo, norm, tmp_path):
     assert expected[:, 2].max() < -1.0  # env actions, not the agent's [-1, 1] ones
 
     meta = export(run, "onnx", tmp_path / "policy.onnx")
+    import onnxruntime  # here, not at collection (a second of each xdist worker's start)
+
     session = onnxruntime.InferenceSession(str(tmp_path / "policy.onnx"), providers=["CPUExecutionProvider"])
     assert [i.name for i in session.get_inputs()] == ["obs"] and [o.name for o in session.get_outputs()] == ["action"]
     onnx_actions = session.run(["action"], {"obs": obs})[0]
@@ -148,6 +149,8 @@ def test_replayed_export_reproduces_rl_evals_returns(runs, algo, norm, tmp_path)
     returns = json.loads((tmp_path / "score.json").read_text())["returns"]
     export(run, "onnx", tmp_path / "p.onnx")
     export(run, "torchscript", tmp_path / "p.pt")
+    import onnxruntime
+
     session = onnxruntime.InferenceSession(str(tmp_path / "p.onnx"), providers=["CPUExecutionProvider"])
     loaded = torch.jit.load(str(tmp_path / "p.pt"))
     ts_returns = replay(lambda o: loaded(torch.from_numpy(o)).detach().numpy(), 3, 5)
