@@ -150,7 +150,6 @@ def export_cli(*args: str) -> CliResult:
     return run_in_process(lambda: cli(), "rl-export", args)
 
 
-
 def shared_fixture(item: pytest.Item) -> str | None:
     """The suite's own module- or session-scoped fixture that ``item`` uses, if any: its users must run one after
     another on one worker, or each worker (and each return to the module) makes the fixture again."""

@@ -35,14 +35,13 @@ def test_order_keeps_a_group_in_one_share_and_prices_unknown_tests_by_their_kind
              FakeItem("d"), FakeItem("e"), FakeItem("new_slow", True), FakeItem("f")]
     costs = {"a": 100.0, "b": 60.0, "c": 50.0, "d": 1.0, "e": 2.0, "f": 3.0}
     ordered = order(items, costs, 2, is_slow=lambda i: i.slow, group=lambda i: i.group)
-    assert sorted(i.nodeid for i in ordered) == sorted(i.nodeid for i in items)
-    first, second = ordered[:3], ordered[3:]
     names = [i.nodeid for i in ordered]
-    assert names.index("c") == names.index("b") + 1  # together, in collection order
-    assert ("b" in [i.nodeid for i in first]) == ("c" in [i.nodeid for i in first])
+    assert sorted(names) == sorted(i.nodeid for i in items)
+    first = set(names[:3])  # worksteal's first share of 7 on 2 workers
+    assert names.index("c") == names.index("b") + 1  # together, in collection order, in one share
+    assert ("b" in first) == ("c" in first)
     # the group (110) and a (100) go to different workers; the unknown slow test costs the slow median (60)
-    assert {"a", "b"} & {i.nodeid for i in first} and {"a", "b"} & {i.nodeid for i in second}
-    assert "a" not in [i.nodeid for i in first] or "b" not in [i.nodeid for i in first]
+    assert ("a" in first) != ("b" in first)
 
 
 def test_without_xdist_the_order_is_costliest_first():
