@@ -64,6 +64,21 @@ def test_plan_keeps_queue_order_and_the_minutes(bench):
     assert [c.label() for c in run.plan(queue[:1], 10, 1, {})[0]] == ["sac Hopper-v5 seed 0"]
 
 
+def test_whole_only_leaves_a_cell_that_would_stop_at_a_segment_and_only_keeps_those_names(bench, monkeypatch):
+    """With ``--whole`` the 50-minute td3 Ant seed 0 that plan cuts to its first 100k in 30 minutes is left and
+    the 30-minute seed 1 after it goes instead; ``--only`` keeps the queue order among the names it gives and
+    names the queue's names when one is not among them."""
+    queue = cells(("sac", "hopper", 0, 70), ("sac", "hopper", 1, 70), ("td3", "ant", 0, 50), ("td3", "ant", 1, 30))
+    assert [[c.label() for c in slot] for slot in run.plan(queue, 100, 2, {}, whole_only=True)] == [
+        ["sac Hopper-v5 seed 0", "td3 Ant-v5 seed 1"], ["sac Hopper-v5 seed 1"]]
+    assert run.fitting(queue[2], 30, {}, whole_only=True) is None and run.fitting(queue[2], 30, {}).until == 100_000
+    assert [c.label() for c in run.pending(queue, only=("td3",))] == ["td3 Ant-v5 seed 0", "td3 Ant-v5 seed 1"]
+    monkeypatch.setattr(run, "read_queue", lambda: queue)
+    assert run.queue_names("td3,sac") == ("td3", "sac")
+    with pytest.raises(run.QueueError, match=r"no queue cell is named td7 \(the names: sac, td3\)"):
+        run.queue_names("td3,td7")
+
+
 def test_queue_guesses_follow_this_cpu_kinds_recorded_runs(bench, monkeypatch):
     """A CPU kind that ran the queue's SAC HalfCheetah guess (70 min) in 84 min scales every other guess by 1.2;
     runs recorded on another host do not count."""

@@ -1,6 +1,7 @@
 """MuJoCo learning benchmark, advanced run by run from a committed queue (queue.csv), beside other work.
 
     python benchmarks/mujoco/run.py --next --minutes 90   # start the next runs that fit in 90 minutes (detached)
+    python benchmarks/mujoco/run.py --next --minutes 90 --whole --only td3-fujimoto   # whole runs of one name
     python benchmarks/mujoco/run.py --status              # the queue: recorded, running/unfinished, pending
     python benchmarks/mujoco/run.py --pause               # SIGSTOP the running jobs (while timing something else)
     python benchmarks/mujoco/run.py --unpause             # SIGCONT them
@@ -282,12 +283,15 @@ def guess_scale(ledger: dict[str, dict[str, str]], host: str) -> tuple[float, in
     return (statistics.median(ratios), len(ratios)) if ratios else (1.0, 0)
 
 
-def fitting(cell: Cell, minutes: float, ledger: dict[str, dict[str, str]]) -> Cell | None:
+def fitting(cell: Cell, minutes: float, ledger: dict[str, dict[str, str]], whole_only: bool = False) -> Cell | None:
     """The cell to its last step if that fits in ``minutes``; else to the furthest SEGMENT boundary past its
-    checkpoint that fits (the rest continues later, from the checkpoint); None when not even the next one does."""
+    checkpoint that fits (the rest continues later, from the checkpoint); None when not even the next one does, or,
+    with ``whole_only`` (a machine whose run directories may not survive), when the whole rest does not fit."""
     whole = replace(cell, until=STEPS)
     if estimated_minutes(whole, ledger)[0] <= minutes:
         return whole
+    if whole_only:
+        return None
     start = checkpoint_step(cell.run_dir)
     ends = range(start // SEGMENT * SEGMENT + SEGMENT, STEPS, SEGMENT)
     parts = [replace(cell, until=end) for end in ends if estimated_minutes(replace(cell, until=end), ledger)[0]
@@ -295,7 +299,8 @@ def fitting(cell: Cell, minutes: float, ledger: dict[str, dict[str, str]]) -> Ce
     return parts[-1] if parts else None
 
 
-def plan(cells: list[Cell], minutes: float, jobs: int, ledger: dict[str, dict[str, str]]) -> list[list[Cell]]:
+def plan(cells: list[Cell], minutes: float, jobs: int, ledger: dict[str, dict[str, str]],
+         whole_only: bool = False) -> list[list[Cell]]:
     """Cells in queue order onto ``jobs`` slots, each to the slot free first; a cell that would not finish within
     ``minutes`` runs to the furthest segment end that does (``fitting``), or, when none does, is left for later (a
     shorter one after it may still fit); one that needs no run here (see ``to_run``) is skipped."""
@@ -305,15 +310,25 @@ def plan(cells: list[Cell], minutes: float, jobs: int, ledger: dict[str, dict[st
         if not to_run(cell):
             continue
         slot = busy.index(min(busy))
-        part = fitting(cell, minutes - busy[slot], ledger)
+        part = fitting(cell, minutes - busy[slot], ledger, whole_only)
         if part is not None:
             slots[slot].append(part)
             busy[slot] += estimated_minutes(part, ledger)[0]
     return [s for s in slots if s]
 
 
-def pending(cells: list[Cell]) -> list[Cell]:
-    return [c for c in cells if not c.record.is_file()]
+def pending(cells: list[Cell], only: tuple[str, ...] = ()) -> list[Cell]:
+    """The cells not yet recorded; with ``only``, those of these queue names alone."""
+    return [c for c in cells if not c.record.is_file() and (not only or c.name in only)]
+
+
+def queue_names(text: str) -> tuple[str, ...]:
+    """``--only``'s comma-separated queue names, each checked against the queue."""
+    names = tuple(n for n in text.split(",") if n)
+    known = sorted({c.name for c in read_queue()})
+    if unknown := [n for n in names if n not in known]:
+        raise QueueError(f"--only: no queue cell is named {', '.join(unknown)} (the names: {', '.join(known)})")
+    return names
 
 
 def to_run(cell: Cell) -> bool:
@@ -325,12 +340,12 @@ def to_run(cell: Cell) -> bool:
 
 
 def next_cell(cells: list[Cell], taken: set[Cell], minutes_left: float,
-              ledger: dict[str, dict[str, str]]) -> Cell | None:
+              ledger: dict[str, dict[str, str]], whole_only: bool = False) -> Cell | None:
     """The first cell in queue order that no job has taken, that needs a run (``to_run``) and that finishes, or
     reaches a segment's end, within ``minutes_left`` (``fitting``; as in ``plan``, one that cannot is left for
     later and a shorter one after it may go first)."""
     for cell in cells:
-        if cell not in taken and to_run(cell) and (part := fitting(cell, minutes_left, ledger)) is not None:
+        if cell not in taken and to_run(cell) and (part := fitting(cell, minutes_left, ledger, whole_only)):
             return part
     return None
 
@@ -409,9 +424,11 @@ def run_cell(cell: Cell) -> int:
     return code
 
 
-def write_plan(plan_file: Path, slots: list[list[Cell]], deadline: float) -> None:
-    """What ``drive`` reads: each job's planned cells and the epoch time by which its further runs must end."""
-    plan_file.write_text(json.dumps({"deadline": deadline, "slots": [
+def write_plan(plan_file: Path, slots: list[list[Cell]], deadline: float, only: tuple[str, ...] = (),
+               whole_only: bool = False) -> None:
+    """What ``drive`` reads: each job's planned cells, the epoch time by which its further runs must end, and the
+    choice of further cells (``--only``, ``--whole``)."""
+    plan_file.write_text(json.dumps({"deadline": deadline, "only": list(only), "whole_only": whole_only, "slots": [
         [{**c.__dict__, "overrides": list(c.overrides)} for c in slot] for slot in slots]}))
 
 
@@ -424,6 +441,7 @@ def drive(plan_file: Path) -> None:
     planned = json.loads(plan_file.read_text())
     slots = [[Cell(**{**c, "overrides": tuple(c["overrides"])}) for c in slot] for slot in planned["slots"]]
     deadline = float(planned["deadline"])
+    only, whole_only = tuple(planned.get("only", ())), bool(planned.get("whole_only", False))
     taken = {cell for slot in slots for cell in slot}
     choosing = threading.Lock()
 
@@ -433,7 +451,8 @@ def drive(plan_file: Path) -> None:
         while True:
             with choosing:
                 try:
-                    cell = next_cell(pending(read_queue()), taken, (deadline - time.time()) / 60, read_ledger())
+                    cell = next_cell(pending(read_queue(), only), taken, (deadline - time.time()) / 60,
+                                     read_ledger(), whole_only)
                 except QueueError as exc:  # edited while the driver runs: the jobs running now go on
                     log_line(f"next: none, {exc}")
                     return
@@ -447,23 +466,23 @@ def drive(plan_file: Path) -> None:
     log_line("driver done")
 
 
-def start_next(minutes: float, jobs: int) -> None:
+def start_next(minutes: float, jobs: int, only: tuple[str, ...] = (), whole_only: bool = False) -> None:
     pid = driver_pid()
     if pid is not None:
         sys.exit(f"error: a benchmark driver already runs (pid {pid}); --status shows it, --collect when it ends")
     ledger = read_ledger()
-    todo = pending(read_queue())
+    todo = pending(read_queue(), only)
     if not todo:
-        print("the queue is done: every cell is recorded")
+        print("the queue is done: every cell is recorded" + (f" among {', '.join(only)}" if only else ""))
         return
-    slots = plan(todo, minutes, jobs, ledger)
+    slots = plan(todo, minutes, jobs, ledger, whole_only)
     if not slots:
         first, source = estimated_minutes(todo[0], ledger)
         sys.exit(f"error: --minutes {minutes:g} fits no run (the next, {todo[0].label()}, needs ~{first:.0f} min, "
                  f"{source})")
     SWEEP.mkdir(parents=True, exist_ok=True)
     plan_file = SWEEP / "plan.json"
-    write_plan(plan_file, slots, deadline=time.time() + minutes * 60)
+    write_plan(plan_file, slots, deadline=time.time() + minutes * 60, only=only, whole_only=whole_only)
     for number, slot in enumerate(slots):
         for cell in slot:
             needed, source = estimated_minutes(cell, ledger)
@@ -777,6 +796,10 @@ def main() -> None:
     action.add_argument("--drive", type=Path, help=argparse.SUPPRESS)  # the detached driver itself
     parser.add_argument("--minutes", type=float, default=120, help="with --next: runs must finish within this")
     parser.add_argument("--jobs", type=int, default=2, help="with --next: runs at a time (one torch thread each)")
+    parser.add_argument("--only", default="", metavar="NAMES",
+                        help="with --next: only the cells of these comma-separated queue names (e.g. td3-fujimoto)")
+    parser.add_argument("--whole", action="store_true",
+                        help="with --next: whole runs only, no segments (where run directories may not survive)")
     args = parser.parse_args()
     try:
         run_action(args)
@@ -786,7 +809,7 @@ def main() -> None:
 
 def run_action(args: argparse.Namespace) -> None:
     if args.next:
-        start_next(args.minutes, args.jobs)
+        start_next(args.minutes, args.jobs, queue_names(args.only), args.whole)
     elif args.collect:
         collect()
     elif args.status:
