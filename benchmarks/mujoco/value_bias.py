@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -52,12 +52,29 @@ class EpisodeBias:
                 f"(Q - G {self.q_mean[0] - self.g_mean:+.1f})")
 
 
+@dataclass
+class PlayedSteps:
+    """What play_episode's on_step hands over, step by step."""
+
+    observations: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    ended: bool = False  # terminated (not cut by the time limit)
+
+    def keep(self, obs, action, reward: float, terminated: bool) -> None:
+        self.observations.append(obs)
+        self.actions.append(action)
+        self.rewards.append(reward)
+        self.ended = terminated
+
+
 def measure(path: Path, episodes: int, tail: int) -> tuple[dict, list[EpisodeBias]]:
     import torch
 
     from rl_cli.rundir.checkpoint import load_validated
     from rl_cli.training.build import build_policy
     from rl_cli.training.envs import make_env
+    from rl_cli.training.episodes import play_episode
 
     state = load_validated(path)
     config = state["config"]
@@ -73,16 +90,9 @@ def measure(path: Path, episodes: int, tail: int) -> tuple[dict, list[EpisodeBia
     results = []
     try:
         for seed in range(first_seed, first_seed + episodes):
-            obs, _ = env.reset(seed=seed)
-            observations, actions, rewards = [], [], []
-            terminated = truncated = False
-            while not (terminated or truncated):
-                obs_t = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-                action = agent.act(obs_t)[0]
-                observations.append(obs_t[0])
-                actions.append(action)
-                obs, reward, terminated, truncated, _ = env.step(action.numpy())
-                rewards.append(reward)
+            steps = PlayedSteps()
+            play_episode(agent, env, seed, on_step=steps.keep)  # the episode rl-eval scores with this seed
+            observations, actions, rewards, terminated = steps.observations, steps.actions, steps.rewards, steps.ended
             returns = discounted_returns(np.asarray(rewards), gamma)
             counted = len(rewards) if terminated else max(len(rewards) - tail, 0)
             if counted == 0:

@@ -32,22 +32,30 @@ class EvalResult:
                 "return_max": float(returns.max()), "length_mean": float(np.mean(self.lengths))}
 
 
-def play_episode(agent: Agent, env: gym.Env, seed: int,
-                 on_frame: Callable[[np.ndarray], None] | None = None) -> tuple[float, int]:
-    """One deterministic episode from ``env.reset(seed=seed)``; on_frame receives each rendered frame if given."""
+# what on_step receives at each step: the observation and action tensors (unbatched), the reward, and whether the
+# episode terminated there (not cut by its time limit)
+StepHook = Callable[[torch.Tensor, torch.Tensor, float, bool], None]
+
+
+def play_episode(agent: Agent, env: gym.Env, seed: int, on_frame: Callable[[np.ndarray], None] | None = None,
+                 on_step: StepHook | None = None) -> tuple[float, int]:
+    """One deterministic episode from ``env.reset(seed=seed)``; on_frame receives each rendered frame and on_step
+    each step (benchmarks/mujoco/value_bias.py sets the critics beside the returns) if given."""
     obs, _ = env.reset(seed=seed)
     total, length, done = 0.0, 0, False
     if on_frame is not None:
         on_frame(env.render())
     while not done:
         obs_t = torch.as_tensor(obs, dtype=torch.float32, device=agent.device).unsqueeze(0)
-        action = agent.act(obs_t)[0].cpu().numpy()
-        obs, reward, terminated, truncated, _ = env.step(action)
+        action_t = agent.act(obs_t)[0]
+        obs, reward, terminated, truncated, _ = env.step(action_t.cpu().numpy())
         total += float(reward)
         length += 1
         done = terminated or truncated
         if on_frame is not None:
             on_frame(env.render())
+        if on_step is not None:
+            on_step(obs_t[0], action_t, float(reward), bool(terminated))
     return total, length
 
 
