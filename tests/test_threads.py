@@ -33,7 +33,10 @@ from rl_cli.training.threads import (
 
 from .conftest import RL_TRAIN, algo_options, compose_cfg, train_cli
 
-SHORT = ["env=pendulum", "total_steps=800", "learning_starts=300", "eval.every=400", "eval.episodes=2",
+# updates start at step 500: 300 updates per env are as telling as 500 (the first differing bit carries on to the
+# end), TD7's (made at the episode ends 600 and 800) include a target copy, at 250, and the actor still acts for 300
+# steps; from step 300 the TD7 invariance case cost 92 CPU s and the SAC one 59
+SHORT = ["env=pendulum", "total_steps=800", "learning_starts=500", "eval.every=400", "eval.episodes=2",
          "log.every=100", "checkpoint.every=400", "log.progress=false"]
 # each algorithm with its switches together (every switch is on in some case): the plain algorithms' paths are
 # parts of these, so they have no case of their own (they cost 95 s of make test for no path the others miss)
@@ -50,11 +53,6 @@ FAST = {"ddpg-envs3-norm-scale"}
 # every other registered algorithm with its defaults (make test)
 SWITCHES.update({f"{a}-defaults": [f"algo={a}"] for a in algo_options()
                  if not any(f"algo={a}" in switches for switches in SWITCHES.values())})
-# these cases' updates (and the mid-run change's) start at step 500, not SHORT's 300: 300 updates per env are as
-# telling as 500 (the first differing bit carries on to the end), TD7's (made at the episode ends 600 and 800)
-# include a target copy, at 250, and the actor still acts for 300 steps; from step 300 the TD7 case cost 92 CPU s
-# and the SAC one 59
-SWITCH_START = "learning_starts=500"
 
 
 def losses(path: Path) -> list[dict[str, str]]:
@@ -188,7 +186,7 @@ def test_acting_runs_on_one_thread_and_the_count_comes_back():
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=() if n in FAST else pytest.mark.slow) for n in SWITCHES])
 def test_same_numbers_at_one_two_and_three_threads(name, tmp_path):
-    runs = [run(tmp_path / f"t{t}", SWITCH_START, *SWITCHES[name], f"threads={t}") for t in (1, 2, 3)]
+    runs = [run(tmp_path / f"t{t}", *SWITCHES[name], f"threads={t}") for t in (1, 2, 3)]
     reference = (runs[0] / "eval.csv").read_bytes()
     assert len(reference.splitlines()) == 3  # header, steps 400 and 800
     for other in runs[1:]:
@@ -201,10 +199,11 @@ def test_same_numbers_at_one_two_and_three_threads(name, tmp_path):
 # exactly (test_resume's SIGKILL case)
 @pytest.mark.slow
 def test_a_resume_at_another_thread_count_continues_the_same_run(tmp_path):
-    whole = run(tmp_path / "whole", "algo=sac", "threads=1")
+    updating = ["algo=sac", "learning_starts=300"]  # updates before the checkpoint at step 400
+    whole = run(tmp_path / "whole", *updating, "threads=1")
     first = tmp_path / "whole" / "checkpoints"
     step_400 = next(p for p in first.glob("step_*400.pt"))
-    resumed = run(tmp_path / "resumed", "algo=sac", "threads=3", f"resume={step_400}")
+    resumed = run(tmp_path / "resumed", *updating, "threads=3", f"resume={step_400}")
     assert (resumed / "eval.csv").read_bytes() == (whole / "eval.csv").read_bytes()
     assert losses(resumed / "train.csv") == losses(whole / "train.csv")
 
@@ -214,7 +213,7 @@ def test_a_run_whose_thread_count_changes_midway_gives_the_same_numbers(tmp_path
     from rl_cli.training.build import build
     from rl_cli.training.loop import train_loop
 
-    switches = [SWITCH_START, "algo=td3", "network.layer_norm=true", "algo.grad_clip_norm=0.5"]
+    switches = ["algo=td3", "network.layer_norm=true", "algo.grad_clip_norm=0.5"]
     fixed = run(tmp_path / "fixed", *switches, "threads=2")
     cfg = compose_cfg([*SHORT, *switches])
     moving = tmp_path / "moving"
