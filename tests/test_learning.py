@@ -15,8 +15,9 @@ Where a cheaper setting learned as reliably, a case uses it (hand-checked on the
 steps, seeds 0-2; these runs are most of make test's CPU time): TD3 with batch 64 (-112 / -136 / -137; 3.8 CPU ms
 per update against 8.3-9.5 at 256), TD3 n_step=3 with it (-110 / -133 / -122), DDPG with batch 64 (-112 / -133 /
 -122; 4.7 against 7.6 ms) and SAC with 64-64 networks (-112 / -135 / -122; 4.1 against 12.6 ms). TD7 keeps its
-defaults because neither cheaper setting held: with batch 64 it reached -367 at 5k on seed 0, with 64-wide layers
-it held a -660 policy checkpoint from 4k to 10k steps on seed 2. Nor did the others' alternatives: with 64-64
+defaults because no cheaper setting held: with batch 64 it reached -367 at 5k on seed 0, with 64-wide layers it
+held a -660 policy checkpoint from 4k to 10k steps on seed 2; at 5k steps 128-wide layers and embeddings gave -213 /
+-139 / -322 and batch 128 -994 on seed 0 (2026-12-23). Nor did the others' alternatives: with 64-64
 networks TD3 reached -113 / -135 / -641, DDPG -113 / -998 / -123 and TD3 n_step=3 -375 / -142 / -132; with batch 64
 SAC fell to -397 on seed 0 (from -111 a step before). The quick start's cheaper preset is its own
 (conf/experiment/quickstart.yaml).
