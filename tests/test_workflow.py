@@ -1,9 +1,11 @@
-"""A quiet console (MuJoCo's asset deprecation dropped, real warnings kept) and sweep job directories named by the
-swept keys only, so that re-running a sweep with resume=auto continues each job in its own directory."""
+"""A quiet console (MuJoCo's asset deprecation dropped, real warnings kept), a start that loads only what the run
+uses, and sweep job directories named by the swept keys only, so that re-running a sweep with resume=auto continues
+each job in its own directory."""
 
 from __future__ import annotations
 
 import csv
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -46,6 +48,37 @@ def test_without_rl_cli_mujoco_prints_it_itself(tmp_path):
     code = "import gymnasium as gym; gym.make('HalfCheetah-v5'); gym.make('HalfCheetah-v5')"
     result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert (result.stdout + result.stderr).count("settotalmass") == 2
+
+
+# what a Pendulum run's start loads: its env and TensorBoard writer, then whether boto3 still imports for whoever
+# needs it later (a tracker's S3 artifact store)
+PENDULUM_START = """
+import sys
+from rl_cli.rundir.logs import SummaryWriter
+from rl_cli.training.envs import make_env
+make_env("Pendulum-v1").reset(seed=0)
+writer = SummaryWriter("tb")
+writer.add_scalar("x", 1.0, 0)
+writer.close()
+print(sorted(name for name in ("mujoco", "boto3", "botocore") if name in sys.modules))
+try:
+    import boto3
+    print("boto3 imports")
+except ImportError:
+    print("no boto3")
+"""
+
+
+def test_a_pendulum_run_starts_without_mujoco_or_the_s3_client(tmp_path):
+    """Neither MuJoCo (for a task that is not one of its) nor tensorboard's S3 client (boto3, 0.3-0.5 s where it is
+    installed) is imported for a local classic-control run; the events are written, and boto3 is left importable."""
+    result = subprocess.run([sys.executable, "-c", PENDULUM_START], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    loaded, boto3 = result.stdout.splitlines()
+    assert loaded == "[]"
+    assert boto3 == ("boto3 imports" if importlib.util.find_spec("boto3") else "no boto3")
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
 
 
 def _root(tmp_path: Path, task: list[str], command_line: list[str] | None, params: dict | None = None):

@@ -6,23 +6,43 @@ and TensorBoard. The console shows a live bar on a terminal and plain periodic l
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, TextIO
 
 from tensorboard.compat.proto.summary_pb2 import Summary
-from torch.utils.tensorboard import SummaryWriter
-from torch.utils.tensorboard.summary import hparams as hparams_summaries
 from tqdm import tqdm
 
 from rl_cli.config.schema import flatten
 from rl_cli.rundir.directory import repair_csv
 from rl_cli.rundir.trackers import TrackerSet
 from rl_cli.training.video import gif_bytes
+
+
+@contextlib.contextmanager
+def s3_client_hidden() -> Iterator[None]:
+    """tensorboard's file layer imports boto3 and botocore, where they are installed, for s3:// log directories
+    (0.3-0.5 s of every start on a 2-core AMD EPYC); a run directory is local, so that import is hidden from it.
+    Modules already loaded stay as they are, and a later ``import boto3`` (a tracker's) gets the real one."""
+    hidden = [name for name in ("boto3", "botocore") if name not in sys.modules]
+    for name in hidden:
+        sys.modules[name] = None  # type: ignore[assignment]  # how Python marks a module as not importable
+    try:
+        yield
+    finally:
+        for name in hidden:
+            if sys.modules.get(name, False) is None:
+                del sys.modules[name]
+
+
+with s3_client_hidden():
+    from torch.utils.tensorboard import SummaryWriter
+    from torch.utils.tensorboard.summary import hparams as hparams_summaries
 
 # train.csv: these columns, then the agent's own metrics (Agent.METRICS, in its order), then the timings
 TRAIN_HEAD = ("step", "updates", "episodes", "episode_return", "episode_length")

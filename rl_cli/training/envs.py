@@ -39,8 +39,22 @@ def mujoco_warning(message: str, stream: TextIO | None = None) -> None:
         print(f"warning: MuJoCo: {message}", file=stream or sys.stderr, flush=True)
 
 
-def quiet_mujoco_warnings() -> None:
+def may_use_mujoco(env_id: str) -> bool:
+    """False only for a registered task whose entry point is a class outside gymnasium's MuJoCo tasks (Pendulum, the
+    classic-control ones): those start without importing MuJoCo (0.15-0.25 s)."""
+    if "mujoco" in sys.modules:
+        return True
+    try:
+        entry_point = gym.spec(env_id).entry_point
+    except gym.error.Error:  # a module:Task id not imported yet, or an unknown id: its module may use MuJoCo
+        return True
+    return not isinstance(entry_point, str) or "mujoco" in entry_point.lower()
+
+
+def quiet_mujoco_warnings(env_id: str) -> None:
     """Install ``mujoco_warning`` as MuJoCo's warning handler, unless someone else installed one (idempotent)."""
+    if not may_use_mujoco(env_id):
+        return
     try:
         import mujoco
     except ImportError:  # no MuJoCo: nothing prints
@@ -57,7 +71,7 @@ def make_env(env_id: str, kwargs: Mapping[str, Any] | None = None, max_episode_s
         extra["max_episode_steps"] = max_episode_steps
     if render_mode is not None:
         extra["render_mode"] = render_mode
-    quiet_mujoco_warnings()
+    quiet_mujoco_warnings(env_id)
     try:
         env = gym.make(env_id, **extra)
     except ModuleNotFoundError as exc:
