@@ -69,10 +69,11 @@ def one_step_td3(tmp_path_factory, worker_id) -> float:
 
 
 # TD7 does about seven times TD3's work per update (65 against 9 ms on one thread of the AMD EPYC) and learns
-# Pendulum sooner: its case runs 5k steps (4k updates), which reached -147, -238 and -149 on seeds 0, 1 and 2
-# (10k steps: -111 on seed 0). Its policy checkpoints evaluate the best assessed policy, so a lucky early episode
-# can hold the checkpoint for a while (seed 0 kept one policy from 4k to 8k steps).
-STEPS = {"td7": 5000}
+# Pendulum sooner: its case runs 4k steps (3k updates). Evaluated every 500 steps to 5k, seeds 0, 1 and 2 held from
+# 4k on what they ended with at 5k: -147, -238 and -149 (2026-12-23; 10k steps: -111 on seed 0). Its policy
+# checkpoints evaluate the best assessed policy, so a lucky early episode can hold the checkpoint for a while (seed
+# 0 kept one policy from 4k to 8k steps).
+STEPS = {"td7": 4000}
 # the cheaper settings of the module docstring
 SETTINGS = {"td3": ["algo.batch_size=64"], "ddpg": ["algo.batch_size=64"], "sac": ["network.hidden_sizes=[64,64]"]}
 
