@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from scipy.stats import trim_mean
 
 from rl_cli.analysis.aggregate import iqm
 from rl_cli.analysis.run_reader import find_runs, write_sweep_index
@@ -47,6 +46,8 @@ def test_iqm_is_rliables_trimmed_mean():
     assert iqm(np.array([100.0, 1, 3, 2, 4])) == pytest.approx(3.0)
     # n = 3: int(0.75) = 0 dropped, so with three seeds the IQM is the plain mean, as in rliable
     assert iqm(np.array([10.0, 20, 90])) == pytest.approx(40.0)
+    from scipy.stats import trim_mean  # here, not at collection: scipy.stats costs every worker ~1.5 s
+
     values = np.random.default_rng(1).normal(size=11)
     assert iqm(values) == pytest.approx(trim_mean(values, 0.25))
     assert iqm(np.array([5.0])) == 5.0

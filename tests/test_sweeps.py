@@ -13,7 +13,6 @@ import sys
 import time
 from pathlib import Path
 
-import matplotlib.image
 import numpy as np
 import pytest
 import yaml
@@ -163,6 +162,8 @@ def test_rl_report_over_the_sweep(joblib_sweep, tmp_path):
         assert int(rows[algo]["seeds"]) == 2 and rows[algo]["env"] == "Pendulum-v1"
         assert float(rows[algo]["mean"]) == pytest.approx(np.mean(values))
         assert float(rows[algo]["ci_low"]) <= float(rows[algo]["mean"]) <= float(rows[algo]["ci_high"])
+    import matplotlib.image  # here, not at collection (0.3-0.5 s per worker)
+
     image = matplotlib.image.imread(out / "curves.png")
     assert image.ndim == 3 and image.shape[0] > 100 and np.ptp(image[..., :3]) > 0.5
     assert "| Pendulum-v1 | td3 | 2 |" in (out / "report.md").read_text()

@@ -195,8 +195,8 @@ def test_same_numbers_at_one_two_and_three_threads(name, tmp_path):
     assert thread_column(runs[2])[0] == 3
 
 
-# make test only (13 s of make test-fast): test-fast still changes the count inside a run (below) and resumes
-# exactly (test_resume's SIGKILL case)
+# make test only (13 s of make test-fast): test-fast still runs at 1, 2 and 3 threads (the DDPG case above) and
+# resumes exactly (test_resume's SIGKILL case)
 @pytest.mark.slow
 def test_a_resume_at_another_thread_count_continues_the_same_run(tmp_path):
     updating = ["algo=sac", "learning_starts=300"]  # updates before the checkpoint at step 400
@@ -208,6 +208,8 @@ def test_a_resume_at_another_thread_count_continues_the_same_run(tmp_path):
     assert losses(resumed / "train.csv") == losses(whole / "train.csv")
 
 
+# make test only (15 CPU s of make test-fast's 365): test-fast keeps the fixed 1, 2 and 3 thread runs above
+@pytest.mark.slow
 def test_a_run_whose_thread_count_changes_midway_gives_the_same_numbers(tmp_path):
     """A governor scripted to move between 1, 2 and 3 threads on every look (as a changing load would make it)."""
     from rl_cli.training.build import build

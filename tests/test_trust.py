@@ -335,6 +335,8 @@ def _limited(limit: int):
     return file_size_limit
 
 
+# make test only (12 CPU s of make test-fast's 365): test-fast keeps the full disk under a checkpoint's write
+@pytest.mark.slow
 def test_a_full_disk_under_rl_report_and_rl_export_names_the_file_and_the_retry_works(finished_run, tmp_path):
     """A write cut short by a full disk (here a 20 kB limit per file: the tables fit, the PNGs and the policy do
     not): one line naming the file, no file cut short or temp file left, and the same command afterwards works."""
