@@ -141,6 +141,8 @@ def test_rl_eval_in_a_real_process(cheetah_run, tmp_path):
     assert bad.returncode == 2 and bad.stderr.strip().splitlines() == ["error: episodes=0 is not allowed: must be >= 1"]
 
 
+# make test only (8 CPU s of make test-fast): test-fast keeps TD3's scoring and video above
+@pytest.mark.slow
 def test_rl_eval_scores_and_films_a_sac_policy(tmp_path):
     run = tmp_path / "sac"
     trained = train_cli(*CHEETAH, "algo=sac", f"hydra.run.dir={run}")

@@ -114,7 +114,8 @@ def without_defaults(algo: str, run: Path) -> subprocess.CompletedProcess:
                           timeout=600, env={**env, "RL_CLI_THREAD_DEFAULTS": "0"})
 
 
-@pytest.mark.parametrize("algo", ["td3", "ddpg"])
+# DDPG's case in make test only: test-fast keeps TD3's (the switch is the same for both)
+@pytest.mark.parametrize("algo", ["td3", pytest.param("ddpg", marks=pytest.mark.slow)])
 def test_without_rl_clis_thread_defaults_the_recorded_numbers_are_reproduced(algo, tmp_path):
     """RL_CLI_THREAD_DEFAULTS=0 (no MKL_CBWR) at one thread is how records made before MKL_CBWR (the MuJoCo
     benchmark's first TD3/DDPG runs) are reproduced, on the CPU kind they were made on: there (the AMX machine) it
