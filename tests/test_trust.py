@@ -645,6 +645,8 @@ def test_a_damaged_replay_buffer_file_falls_back_too(finished_run, tmp_path):
     assert f"replay buffer {buffer_file} is damaged" in result.stderr and "step_0000000200.pt" in result.stdout
 
 
+# make test only (make test-fast keeps the checksum cases and the damaged checkpoints above)
+@pytest.mark.slow
 def test_a_policy_with_non_finite_weights_is_refused_by_rl_eval_as_by_rl_export(finished_run, tmp_path):
     """A checkpoint whose actor is NaN (written whole, with a matching checksum): rl-eval scored it with exit 0."""
     from rl_cli.rundir.checkpoint import save_atomic

@@ -122,6 +122,8 @@ def test_a_row_whose_step_does_not_follow_is_set_aside_with_a_warning(tmp_path, 
     assert "(line 4) set aside" in capsys.readouterr().err
 
 
+# make test only (make test-fast keeps test_trust.py's torn last rows)
+@pytest.mark.slow
 def test_a_resume_over_a_damaged_eval_header_gives_the_uninterrupted_runs_log(finished_run, reference_600, tmp_path):
     run = copy_run(finished_run, tmp_path / "run")
     text = (run / "eval.csv").read_text()
@@ -160,6 +162,8 @@ def test_a_damaged_train_row_in_the_middle_keeps_the_rows_after_it(finished_run,
 # --- 4. a replay-buffer file belongs to its checkpoint ------------------------------------------------------------
 
 
+# make test only (make test-fast keeps test_trust.py's damaged replay buffer file)
+@pytest.mark.slow
 def test_an_earlier_steps_buffer_under_the_newest_checkpoint_falls_back_to_the_previous_pair(finished_run, tmp_path):
     run = copy_run(finished_run, tmp_path / "run")
     ckpts = run / "checkpoints"
@@ -171,6 +175,8 @@ def test_an_earlier_steps_buffer_under_the_newest_checkpoint_falls_back_to_the_p
     assert "resuming from" in result.stdout and "step_0000000200.pt at step 200" in result.stdout
 
 
+# make test only (make test-fast keeps test_trust.py's damaged replay buffer file)
+@pytest.mark.slow
 def test_another_runs_buffer_of_the_same_step_and_size_is_refused(finished_run, tmp_path):
     run = copy_run(finished_run, tmp_path / "run")
     other = tmp_path / "other"
