@@ -40,6 +40,14 @@ def algo_options() -> list[str]:
     return [name for name in options if compose_cfg([f"algo={name}"]).algo.agent in algorithms()]
 
 
+def narrow(algo: str, width: int) -> list[str]:
+    """Overrides that make ``algo``'s networks ``width`` wide, for cases whose finding does not depend on the width:
+    its own width keys where it builds its own networks (TD7's algo.*_hidden and algo.zs_dim), else the network
+    group's hidden sizes."""
+    own = [key for key in compose_cfg([f"algo={algo}"]).algo if key.endswith("_hidden") or key == "zs_dim"]
+    return [f"algo.{key}={width}" for key in own] if own else [f"network.hidden_sizes=[{width},{width}]"]
+
+
 # A few hundred steps on Pendulum: enough to exercise warm-up, updates, eval, logs and checkpoints.
 TINY = ["env=pendulum", "total_steps=400", "learning_starts=200", "algo.batch_size=64", "eval.every=200",
         "eval.episodes=2", "log.every=100", "checkpoint.every=200", "log.progress=false", "threads=1"]

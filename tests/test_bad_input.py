@@ -76,6 +76,7 @@ CASES = [
     (["algo=td7", "update_schedule=step"], "algo.policy_checkpoints=true needs update_schedule=episode"),
     (["algo=td7", "algo.lap_alpha=2"], "algo.lap_alpha=2.0 is not allowed"),
     (["algo=td7", "algo.target_every=0"], "algo.target_every=0 is not allowed"),
+    (["algo=td7", "network.hidden_sizes=[64,64]"], "network.hidden_sizes=[64, 64] is not read by algo=td7"),
 ]
 
 

@@ -20,12 +20,12 @@ from rl_cli.training.build import build_policy
 from rl_cli.training.envs import make_env
 
 from .asym_env import HIGH, LOW
-from .conftest import REPO, algo_options, eval_cli, export_cli, run_cli, train_cli
+from .conftest import REPO, algo_options, eval_cli, export_cli, narrow, run_cli, train_cli
 
 ENV_ID = "tests.asym_env:AsymmetricBounds-v0"
 RUN = ["env=pendulum", f"env.id={ENV_ID}", "total_steps=300", "learning_starts=100", "algo.batch_size=32",
        "eval.every=300", "eval.episodes=2", "log.every=100", "checkpoint.every=300", "log.progress=false",
-       "threads=1", "network.hidden_sizes=[32,32]"]
+       "threads=1"]  # and each algorithm's networks 32 wide (narrow)
 # two cases in make test-fast, all six in make test
 FAST = {("td3", True), ("sac", False)}
 CASES = [pytest.param(algo, norm, marks=() if (algo, norm) in FAST else pytest.mark.slow)
@@ -49,7 +49,7 @@ def runs(tmp_path_factory) -> dict[tuple[str, bool], Path]:
         if (algo, norm) not in made:
             run = tmp_path_factory.mktemp(f"{algo}_{norm}") / "run"
             noise = ["noise=none"] if algo == "sac" else []
-            result = train_cli(*RUN, f"algo={algo}", f"algo.obs_norm={str(norm).lower()}", *noise,
+            result = train_cli(*RUN, f"algo={algo}", *narrow(algo, 32), f"algo.obs_norm={str(norm).lower()}", *noise,
                                f"hydra.run.dir={run}")
             assert result.returncode == 0, result.stderr[-2000:]
             made[(algo, norm)] = run

@@ -16,11 +16,11 @@ import torch
 from rl_cli.rundir.checkpoint import load, save_atomic
 from rl_cli.training.rng import STATE_BYTES, device_change_note, load_generator, save_generator, saved_device
 
-from .conftest import algo_options, eval_cli, run_in_process, train_cli
+from .conftest import algo_options, eval_cli, narrow, run_in_process, train_cli
 
 RUN = ["env=pendulum", "total_steps=300", "learning_starts=100", "algo.batch_size=32", "eval.every=150",
        "eval.episodes=2", "log.every=100", "checkpoint.every=150", "log.progress=false", "threads=1",
-       "network.hidden_sizes=[32,32]", "seed=4"]
+       "seed=4"]  # and each algorithm's networks 32 wide (narrow)
 NOTE = "note: resuming on cpu a checkpoint trained on cuda"
 
 
@@ -92,7 +92,7 @@ def test_a_gpu_checkpoint_evaluates_exports_and_resumes_on_cpu(algo, tmp_path):
     from rl_cli.commands.export import cli as export_entry
 
     noise = ["noise=none"] if algo == "sac" else []
-    command = [*RUN, f"algo={algo}", *noise]
+    command = [*RUN, f"algo={algo}", *narrow(algo, 32), *noise]
     trained = train_cli(*command, f"hydra.run.dir={tmp_path / 'cpu'}")
     assert trained.returncode == 0, trained.stderr
     gpu = as_if_trained_on_cuda(tmp_path / "cpu", tmp_path / "gpu")

@@ -15,7 +15,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from rl_cli.commands.train import train
 from rl_cli.rundir.checkpoint import FORMAT, Checkpointer, CheckpointError, load
 
-from .conftest import RL_TRAIN, TINY, algo_options, compose_cfg, train_cli
+from .conftest import RL_TRAIN, TINY, algo_options, compose_cfg, narrow, train_cli
 
 BASE = ["total_steps=900", "learning_starts=200", "algo.batch_size=64", "eval.every=300", "eval.episodes=2",
         "log.every=100", "checkpoint.every=300", "log.progress=false", "threads=1"]
@@ -31,8 +31,9 @@ CASES = {
     # 64-64: bf16 is emulated on CPUs without bf16 units (AVX2), where a 256-256 run took 32 CPU-s alone here and this 6
     "td3-bf16": ["env=pendulum", "algo=td3", "precision=bf16", "network.hidden_sizes=[64,64]"],
 }
-# every other registered algorithm on Pendulum with its defaults
-CASES.update({f"{a}-pendulum": ["env=pendulum", f"algo={a}"] for a in algo_options()
+# every other registered algorithm on Pendulum with its defaults, its networks 64 wide (the width changes nothing
+# that is saved or restored; TD7's 256-wide case cost 39 CPU s beside a benchmark job, most of it in updates)
+CASES.update({f"{a}-pendulum": ["env=pendulum", f"algo={a}", *narrow(a, 64)] for a in algo_options()
               if not any(f"algo={a}" in args for args in CASES.values())})
 
 

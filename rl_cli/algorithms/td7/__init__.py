@@ -1,6 +1,7 @@
 """TD7 (Fujimoto et al. 2023, "For SALE: State-Action Representation Learning for Deep Reinforcement Learning"):
 TD3 with SALE's learned embeddings, LAP prioritized replay, value clipping, target copies and policy checkpoints.
-Its own networks (algo.*_hidden, algo.zs_dim); the network group is not read."""
+Its own networks (algo.*_hidden, algo.zs_dim); a network value other than the default is refused
+(check), not silently dropped."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from rl_cli.algorithms.spec import AlgorithmSpec, OffPolicyConfig
-from rl_cli.config.schema import Activation
+from rl_cli.config.schema import Activation, NetworkConfig
 from rl_cli.errors import ConfigError, require
 
 if TYPE_CHECKING:
@@ -47,8 +48,17 @@ class TD7Config(OffPolicyConfig):
     checkpoint_reset_weight: float = 0.9  # the checkpoint's score is scaled by it then
 
 
+WIDTH_KEYS = "algo.zs_dim, algo.encoder_hidden, algo.critic_hidden, algo.actor_hidden and algo.*_activation"
+
+
 def check(cfg: DictConfig) -> None:
     algo = cfg.algo
+    default = NetworkConfig()
+    for key in ("hidden_sizes", "activation", "layer_norm"):  # TD7 builds its own networks: a change would be lost
+        value = cfg.network[key]
+        if (list(value) if key == "hidden_sizes" else value) != getattr(default, key):
+            shown = getattr(value, "name", str(value).lower() if isinstance(value, bool) else value)
+            raise ConfigError(f"network.{key}={shown} is not read by algo=td7: its networks are set by {WIDTH_KEYS}")
     for key in ("target_every", "policy_delay", "zs_dim", "encoder_hidden", "critic_hidden", "actor_hidden",
                 "checkpoint_episodes", "checkpoint_episodes_late"):
         require(algo[key] >= 1, f"algo.{key}", "an integer >= 1", algo[key])
