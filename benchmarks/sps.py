@@ -15,6 +15,8 @@ keeps torch's default), then the equal-settings comparison (both at --threads, u
     python benchmarks/sps.py --skip-bf16    # fp32 only (precision=bf16 is measured at default and 1024-1024 sizes)
     python benchmarks/sps.py --only-wide --skip-sb3   # rl_cli bf16 against fp32 at 1024-1024 only
     python benchmarks/sps.py --algos td3,td7 --skip-sb3 --skip-scaling   # TD7 beside TD3, fp32 and bf16
+    python benchmarks/sps.py --algos td3,td7 --skip-sb3 --skip-scaling --skip-shipped --skip-wide --threads 1
+                                            # the same at equal settings only, default sizes, one thread
 """
 
 from __future__ import annotations
@@ -56,9 +58,10 @@ def _worker_rl_cli(args: argparse.Namespace) -> float:
         f"algo={args.algo}", "env=hopper", f"env.num_envs={args.num_envs}",
         *([] if shipped else [f"threads={args.threads}"]),
         f"learning_starts={args.warmup}", f"total_steps={args.warmup + args.steps}",
-        f"algo.batch_size={args.batch}", f"network.hidden_sizes=[{args.hidden},{args.hidden}]",
+        f"algo.batch_size={args.batch}",
+        # TD7 builds its own networks (and refuses a network group value other than the default)
         *([f"algo.{net}_hidden={args.hidden}" for net in ("encoder", "critic", "actor")] if args.algo == "td7"
-          else []),
+          else [f"network.hidden_sizes=[{args.hidden},{args.hidden}]"]),
         f"eval.every={10 * (args.warmup + args.steps)}", "eval.episodes=1", "log.progress=false",
         f"log.every={args.steps // 4}", f"checkpoint.every={10 * (args.warmup + args.steps)}",
         f"compile={str(args.compile).lower()}", f"precision={args.precision}",
@@ -266,6 +269,8 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true")
     parser.add_argument("--precision", default="fp32", choices=["fp32", "bf16"], help="rl_cli's precision= (worker)")
     parser.add_argument("--skip-bf16", action="store_true", help="leave out precision=bf16")
+    parser.add_argument("--skip-shipped", action="store_true", help="leave out the as-shipped headline")
+    parser.add_argument("--skip-wide", action="store_true", help="leave out the 1024-1024 bf16 comparison")
     parser.add_argument("--only-wide", action="store_true",
                         help="only bf16 against fp32 (and SB3) at 1024-1024, batch 512 (no default sizes, memory "
                         "or scaling)")
@@ -284,8 +289,8 @@ def main() -> None:
 
     import tempfile
 
-    if args.only_wide and args.skip_bf16:
-        parser.error("--only-wide measures precision=bf16: it cannot go with --skip-bf16")
+    if args.only_wide and (args.skip_bf16 or args.skip_wide):
+        parser.error("--only-wide measures precision=bf16 at 1024-1024: it cannot go with --skip-bf16 or --skip-wide")
 
     if args.quick:
         args.steps, args.reps = 1000, 2
@@ -296,11 +301,11 @@ def main() -> None:
           f"hidden={args.hidden}x2, 1 update/step, learning phase {args.steps} steps after {args.warmup} warm-up")
     results: dict[str, dict] = {}
     default_sizes = [] if args.only_wide else args.algos.split(",")
-    for algo in default_sizes:
+    for algo in [] if args.skip_shipped else default_sizes:
         results[f"{algo}_shipped"] = as_shipped(algo, common, args, tmp)
     for algo in default_sizes:
         results[algo] = compare(algo, common, args, tmp, "")
-    if not args.skip_bf16:
+    if not args.skip_bf16 and not args.skip_wide:
         wide = {**common, "hidden": 1024, "batch": 512, "steps": args.wide_steps}
         print(f"wide: hidden 1024x2, batch 512, learning phase {args.wide_steps} steps", flush=True)
         for algo in args.algos.split(","):
