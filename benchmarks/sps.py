@@ -227,6 +227,9 @@ def compare(algo: str, params: dict, args: argparse.Namespace, tmp: Path, label:
         line += f" | rl_cli bf16 {_runs(ours['bf16'])} = {bf16 / fp32:.2f}x fp32"
     if algo in ("td3", "ddpg"):  # the floor model counts TD3/DDPG's matrix products
         for precision in variants:
+            if precision == "bf16" and not native_bf16():
+                line += " | bf16 GEMM floor not measured (no bf16 units: emulated products take hours)"
+                continue
             floor_s, info = measure("gemm", algo=algo, precision=precision, **params)
             med = statistics.median(ours[precision])
             line += (f" | {precision} GEMM floor {floor_s * 1e3:.2f} ms/update ({info['mflop']:.0f} MFLOP) = "
@@ -234,6 +237,15 @@ def compare(algo: str, params: dict, args: argparse.Namespace, tmp: Path, label:
     print(line, flush=True)
     return {**{f"rl_cli_{k}": v for k, v in ours.items()}, "sb3": theirs}
 
+
+
+def native_bf16() -> bool:
+    """Whether the CPU multiplies bf16 in hardware (AVX512-BF16 or AMX); elsewhere a bf16 torch.mm is emulated."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return True  # unknown: measure it
+    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def measure(kind: str, **kw) -> tuple[float, dict]:
