@@ -24,7 +24,7 @@ from rl_cli.config.paths import CONF_DIR
 from rl_cli.config.schema import JOB_DIRNAME_MAX, job_dirname
 from rl_cli.sweeps.launchers import threads_for_job
 
-from .conftest import RL_TRAIN, TINY, report_cli, run_cli
+from .conftest import RL_TRAIN, TINY, algo_options, report_cli, run_cli
 
 # the launcher and sweeper plugins against real processes (tens of seconds each): in make test, not make test-fast
 HEAVY = pytest.mark.slow
@@ -332,20 +332,25 @@ def test_an_optuna_study_whose_every_trial_fails_still_lists_them(tmp_path):
     assert "Traceback" not in result.stdout + result.stderr
 
 
-def test_a_sequential_sweep_of_all_three_algorithms_runs_every_job_after_a_failed_one(tmp_path):
-    result = run_cli(["-m", "algo=ddpg,td3,sac", "seed=0,-1", *SWEEP_TINY], cwd=tmp_path)
+def test_a_sequential_sweep_of_every_algorithm_runs_every_job_after_a_failed_one(tmp_path):
+    """Every registered algorithm (the registry's list) in one sweep, each with a failing job: each finished job
+    has its HParams (its own keys) and rl-report gives each its variant."""
+    algos = algo_options()
+    result = run_cli(["-m", f"algo={','.join(algos)}", "seed=0,-1", *SWEEP_TINY], cwd=tmp_path)
     sweep = _sweep_dir(tmp_path)
-    index = assert_failed_jobs_recorded(sweep, result, {"1": "seed=-1", "3": "seed=-1", "5": "seed=-1"}, 3)
+    failed = {str(job): "seed=-1" for job in range(1, 2 * len(algos), 2)}
+    index = assert_failed_jobs_recorded(sweep, result, failed, len(algos))
     finished = [read_run(sweep / row["dir"]) for row in index if row["status"] == "finished"]
-    assert sorted(run.algo for run in finished) == ["ddpg", "sac", "td3"]  # the three algorithms in one sweep
-    for run in finished:  # HParams for each, SAC's own keys included
+    assert sorted(run.algo for run in finished) == sorted(algos)
+    for run in finished:  # HParams for each, the algorithm's own keys included
         values, metrics = _hparams_events(run.path / "tb")
         assert values["algo.name"] == run.algo and "hparams/final_return" in metrics
         assert ("algo.lr_alpha" in values) == (run.algo == "sac")
+        assert ("algo.lr_encoder" in values) == (run.algo == "td7")
     reported = report_cli(str(sweep), "--out", str(tmp_path / "report"))
     assert reported.returncode == 0, reported.stderr
     variants = {row["variant"] for row in _rows(tmp_path / "report" / "report.csv")}
-    assert variants == {"ddpg", "td3", "sac"}
+    assert variants == set(algos)
 
 
 def test_job_dirname_stays_short_flat_and_unique():
