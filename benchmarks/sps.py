@@ -42,6 +42,17 @@ ENV_ID = "Hopper-v5"
 SB3_ALGOS = ("td3", "ddpg", "sac")  # TD7 has no SB3 counterpart
 
 
+def widths(algo: str, hidden: int) -> list[str]:
+    """Hidden layers ``hidden`` wide: through the network group, or the algorithm's own width keys where it builds
+    its own networks (TD7, which refuses a network value other than the default). Its embeddings (zs_dim) keep
+    their width: sps.py compares layer widths."""
+    from rl_cli.algorithms import algorithm, algorithms
+
+    spec = algorithm(algo) if algo in algorithms() else None  # ddpg: a td3 configuration, the network group's
+    own = [key for key in spec.width_keys if key.endswith("_hidden")] if spec else []
+    return [f"algo.{key}={hidden}" for key in own] if own else [f"network.hidden_sizes=[{hidden},{hidden}]"]
+
+
 # ----------------------------------------------------------------------------------------------- workers
 def _worker_rl_cli(args: argparse.Namespace) -> float:
     import torch
@@ -59,9 +70,7 @@ def _worker_rl_cli(args: argparse.Namespace) -> float:
         *([] if shipped else [f"threads={args.threads}"]),
         f"learning_starts={args.warmup}", f"total_steps={args.warmup + args.steps}",
         f"algo.batch_size={args.batch}",
-        # TD7 builds its own networks (and refuses a network group value other than the default)
-        *([f"algo.{net}_hidden={args.hidden}" for net in ("encoder", "critic", "actor")] if args.algo == "td7"
-          else [f"network.hidden_sizes=[{args.hidden},{args.hidden}]"]),
+        *widths(args.algo, args.hidden),
         f"eval.every={10 * (args.warmup + args.steps)}", "eval.episodes=1", "log.progress=false",
         f"log.every={args.steps // 4}", f"checkpoint.every={10 * (args.warmup + args.steps)}",
         f"compile={str(args.compile).lower()}", f"precision={args.precision}",

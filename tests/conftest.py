@@ -42,9 +42,10 @@ def algo_options() -> list[str]:
 
 def narrow(algo: str, width: int) -> list[str]:
     """Overrides that make ``algo``'s networks ``width`` wide, for cases whose finding does not depend on the width:
-    its own width keys where it builds its own networks (TD7's algo.*_hidden and algo.zs_dim), else the network
-    group's hidden sizes."""
-    own = [key for key in compose_cfg([f"algo={algo}"]).algo if key.endswith("_hidden") or key == "zs_dim"]
+    the width keys its spec declares where it builds its own networks (TD7), else the network group's."""
+    from rl_cli.algorithms import algorithm
+
+    own = algorithm(compose_cfg([f"algo={algo}"]).algo.agent).width_keys
     return [f"algo.{key}={width}" for key in own] if own else [f"network.hidden_sizes=[{width},{width}]"]
 
 

@@ -45,3 +45,6 @@ class AlgorithmSpec:
     build: Callable[..., Any]  # (cfg, obs_dim, act_dim, device, noise) -> Agent
     aliases: tuple[str, ...] = ()  # how older saved configs named it (their algo._target_ class path)
     sets_priorities: bool = False  # its updates hand priorities back (Agent.priorities): replay=prioritized works
+    # the algo.* keys that set its networks' widths where it builds its own (the network group is then not read);
+    # empty: the network group's hidden_sizes
+    width_keys: tuple[str, ...] = ()

@@ -48,7 +48,7 @@ class TD7Config(OffPolicyConfig):
     checkpoint_reset_weight: float = 0.9  # the checkpoint's score is scaled by it then
 
 
-WIDTH_KEYS = "algo.zs_dim, algo.encoder_hidden, algo.critic_hidden, algo.actor_hidden and algo.*_activation"
+WIDTH_KEYS = ("zs_dim", "encoder_hidden", "critic_hidden", "actor_hidden")  # and algo.*_activation
 
 
 def check(cfg: DictConfig) -> None:
@@ -58,7 +58,9 @@ def check(cfg: DictConfig) -> None:
         value = cfg.network[key]
         if (list(value) if key == "hidden_sizes" else value) != getattr(default, key):
             shown = getattr(value, "name", str(value).lower() if isinstance(value, bool) else value)
-            raise ConfigError(f"network.{key}={shown} is not read by algo=td7: its networks are set by {WIDTH_KEYS}")
+            own = ", ".join(f"algo.{name}" for name in WIDTH_KEYS)
+            raise ConfigError(f"network.{key}={shown} is not read by algo=td7: its networks are set by {own} and "
+                              "algo.*_activation")
     for key in ("target_every", "policy_delay", "zs_dim", "encoder_hidden", "critic_hidden", "actor_hidden",
                 "checkpoint_episodes", "checkpoint_episodes_late"):
         require(algo[key] >= 1, f"algo.{key}", "an integer >= 1", algo[key])
@@ -101,4 +103,5 @@ def build(cfg: DictConfig, obs_dim: int, act_dim: int, device: torch.device,
     )
 
 
-SPEC = AlgorithmSpec(agent="td7", config=TD7Config, check=check, build=build, sets_priorities=True)
+SPEC = AlgorithmSpec(agent="td7", config=TD7Config, check=check, build=build, sets_priorities=True,
+                     width_keys=WIDTH_KEYS)
