@@ -11,10 +11,12 @@ since issue 20 changes no number (rl_cli/training/threads.py); the CPU kind does
 other last bits, tests/reference/README.md), so each run is a different draw on another kind of machine and the
 thresholds keep a margin for that.
 
-Where a cheaper setting learned as reliably, a case uses it (hand-checked on the AVX2 AMD EPYC, 2026-12-22, 10k
-steps, seeds 0-2; these runs are most of make test's CPU time): TD3 with batch 64 (-112 / -136 / -137; 3.8 CPU ms
-per update against 8.3-9.5 at 256), TD3 n_step=3 with it (-110 / -133 / -122), DDPG with batch 64 (-112 / -133 /
--122; 4.7 against 7.6 ms) and SAC with 64-64 networks (-112 / -135 / -122; 4.1 against 12.6 ms). TD7 keeps its
+Where a cheaper setting learned as reliably, a case uses it (hand-checked on the AVX2 AMD EPYC, 10k steps, seeds
+0-2; these runs are most of make test's CPU time): TD3 with batch 64 and 128-128 networks (-142 / -135 / -127; at
+256-256 -112 / -136 / -137, and batch 64 took 3.8 CPU ms per update against 8.3-9.5 at 256), TD3 n_step=3 with them
+(-149 / -135 / -122; at 256-256 -110 / -133 / -122), DDPG with batch 64 and 128-128 networks (-112 / -134 / -123;
+at 256-256 -112 / -133 / -122) and SAC with 64-64 networks (-112 / -135 / -122; 4.1 against 12.6 ms). The 128-wide
+runs (2026-12-24) took 24-30 CPU s each on one thread beside two benchmark jobs. TD7 keeps its
 defaults because no cheaper setting held: with batch 64 it reached -367 at 5k on seed 0, with 64-wide layers it
 held a -660 policy checkpoint from 4k to 10k steps on seed 2; at 5k steps 128-wide layers and embeddings gave -213 /
 -139 / -322 and batch 128 -994 on seed 0 (2026-12-23). Nor did the others' alternatives: with 64-64
@@ -75,7 +77,9 @@ def one_step_td3(tmp_path_factory, worker_id) -> float:
 # 0 kept one policy from 4k to 8k steps).
 STEPS = {"td7": 4000}
 # the cheaper settings of the module docstring
-SETTINGS = {"td3": ["algo.batch_size=64"], "ddpg": ["algo.batch_size=64"], "sac": ["network.hidden_sizes=[64,64]"]}
+NARROW = ["network.hidden_sizes=[128,128]"]
+SETTINGS = {"td3": ["algo.batch_size=64", *NARROW], "ddpg": ["algo.batch_size=64", *NARROW],
+            "sac": ["network.hidden_sizes=[64,64]"]}
 
 
 @pytest.mark.parametrize("algo", algo_options())
@@ -92,8 +96,8 @@ def test_pendulum_10k_steps(algo, tmp_path, request):
 
 
 def test_td3_n_step_3_pendulum_10k_steps(one_step_td3, tmp_path):
-    """3-step returns (algo.n_step=3) at TD3's case's batch 64, checked by hand for seeds 0, 1 and 2: -110, -133,
-    -122 (one-step: -112, -136, -137). Compared with the one-step run of the same seed in the same session: an
+    """3-step returns (algo.n_step=3) at TD3's case's settings, checked by hand for seeds 0, 1 and 2: -149, -135,
+    -122 (one-step: -142, -135, -127). Compared with the one-step run of the same seed in the same session: an
     n-step path that fell back to one step would give that run's numbers exactly. (The window's sums and
     bootstraps are checked term by term in tests/test_nstep.py; at batch 256 n-step's -112 against one-step's
     -202 on seed 0 was one lucky seed, not a margin to test: seed 1 gave -133 against -135.)"""
