@@ -40,6 +40,16 @@ resume: null          # auto (newest valid checkpoint in this run dir, else fres
 
 hydra:
   output_subdir: null       # rl-train writes .hydra/ itself, once the run dir is known to be this run's
+  help:                     # what rl-train --help prints around the groups and the config
+    app_name: rl-train
+    header: |
+      rl-train: train DDPG, TD3, SAC or TD7 on a gymnasium task; choose with group=option, override with key=value.
+        rl-train algo=sac env=halfcheetah seed=1          one run (outputs/runs/<date>_<algo>_<env>_seed<N>/)
+        rl-train -m algo=td3,ddpg seed=0,1,2              a sweep (outputs/multirun/<date>/)
+        rl-train env=hopper resume=auto hydra.run.dir=D   continue a run from its newest checkpoint
+        rl-train experiment=td3_fujimoto env=ant --cfg job   show the composed config, run nothing
+    footer: |
+      Every key is typed and range-checked before anything runs. Hydra's own options: rl-train --hydra-help
   callbacks:
     sweep_index:            # index.csv at the sweep root: job, status, final return, overrides
       _target_: rl_cli.sweeps.index.SweepIndex

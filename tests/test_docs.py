@@ -121,3 +121,16 @@ def test_every_journal_entry_has_its_date_cpu_kind_and_commit_newest_first():
     assert not bad, f"journal entries without date · CPU kind · commit · what: {bad[:3]}"
     dates = [JOURNAL_HEADING.match(h).group(1) for h in headings]
     assert dates == sorted(dates, reverse=True), "benchmarks/JOURNAL.md is newest first"
+
+
+def test_rl_train_help_lists_the_groups_a_user_chooses_and_its_examples_compose():
+    """The groups are conf/'s folders (not the typed schemas behind them), and every example line of the header
+    composes and validates, as the pages' lines do."""
+    shown = help_text("rl-train")
+    listed = re.findall(r"^([\w/]+): ", shown.split("== Configuration groups ==")[1].split("== Config ==")[0], re.M)
+    groups = sorted(p.name for p in (REPO / "conf").iterdir() if p.is_dir() and p.name != "hydra")
+    assert listed == groups
+    examples = [line.split("  ")[1].strip() for line in shown.splitlines() if line.startswith("  rl-train ")]
+    assert len(examples) >= 3
+    for line in examples:
+        test_every_rl_train_line_of_the_docs_composes_and_validates("rl-train --help", line)

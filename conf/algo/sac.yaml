@@ -2,7 +2,7 @@
 # SAC (Haarnoja et al. 2018) with the learned temperature of the follow-up paper; the SAC papers' defaults.
 # It explores by sampling its own policy, so it selects noise=none (another noise is refused).
 defaults:
-  - /schema/algo/sac@algo
+  - /algo_schema_sac@algo
   - override /noise: none
   - _self_
 algo:

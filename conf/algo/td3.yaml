@@ -1,6 +1,6 @@
 # TD3 (Fujimoto et al. 2018) with the seed's hyper-parameter table. Explores with noise (the noise group).
 defaults:
-  - /schema/algo/td3@_here_
+  - /algo_schema_td3@_here_
   - _self_
 name: td3
 gamma: 0.99

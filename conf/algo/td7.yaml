@@ -3,7 +3,7 @@
 # authors' settings (sfujim/TD7 c1c280d: TD7.py's Hyperparameters, main.py's arguments). It trains in bursts at
 # episode ends, after its checkpoint assessment: update_schedule=episode, one env.
 defaults:
-  - /schema/algo/td7@algo
+  - /algo_schema_td7@algo
   - override /replay: prioritized   # LAP: the priorities each update hands back
   - _self_
 learning_starts: 25000             # --timesteps_before_training 25e3

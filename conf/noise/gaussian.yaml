@@ -1,6 +1,6 @@
 # a = clip(mu(s) + N(0, sigma), -1, 1) in the normalised action space.
 defaults:
-  - /schema/noise/gaussian@_here_
+  - /noise_schema_gaussian@_here_
   - _self_
 sigma: 0.1
 sigma_final: null   # set with decay_steps for a linear decay of sigma

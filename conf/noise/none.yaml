@@ -1,4 +1,4 @@
 # No exploration noise (the deterministic policy acts as is).
 defaults:
-  - /schema/noise/none@_here_
+  - /noise_schema_none@_here_
   - _self_

@@ -1,6 +1,6 @@
 # Ornstein-Uhlenbeck: x += theta * (0 - x) * dt + sigma * sqrt(dt) * N(0, 1); state per env, reset per episode.
 defaults:
-  - /schema/noise/ou@_here_
+  - /noise_schema_ou@_here_
   - _self_
 sigma: 0.2
 theta: 0.15

@@ -270,13 +270,14 @@ def register_schemas() -> None:
     if not OmegaConf.has_resolver("by_task"):
         OmegaConf.register_new_resolver("by_task", _by_task_resolver)
     cs = ConfigStore.instance()
+    # top-level names, not config groups: `rl-train --help` lists every group, and these are not choices
     cs.store(name="train_schema", node=TrainConfig)
     for spec in algorithms().values():
-        cs.store(group="schema/algo", name=spec.agent, node=spec.config)
+        cs.store(name=f"algo_schema_{spec.agent}", node=spec.config)
     for kind, node in NOISE_SCHEMAS.items():
-        cs.store(group="schema/noise", name=kind, node=node)
+        cs.store(name=f"noise_schema_{kind}", node=node)
     for kind, node in REPLAY_SCHEMAS.items():
-        cs.store(group="schema/replay", name=kind, node=node)
+        cs.store(name=f"replay_schema_{kind}", node=node)
 
 
 # Above this many torch threads MKL's strict mode stopped giving threads=1's numbers: from 22 threads on a 2-core
