@@ -15,8 +15,9 @@ Where a cheaper setting learned as reliably, a case uses it (hand-checked on the
 0-2; these runs are most of make test's CPU time): TD3 with batch 64 and 128-128 networks (-142 / -135 / -127; at
 256-256 -112 / -136 / -137, and batch 64 took 3.8 CPU ms per update against 8.3-9.5 at 256), TD3 n_step=3 with them
 (-149 / -135 / -122; at 256-256 -110 / -133 / -122), DDPG with batch 64 and 128-128 networks (-112 / -134 / -123;
-at 256-256 -112 / -133 / -122) and SAC with 64-64 networks (-112 / -135 / -122; 4.1 against 12.6 ms). The 128-wide
-runs (2026-12-24) took 24-30 CPU s each on one thread beside two benchmark jobs. TD7 keeps its
+at 256-256 -112 / -133 / -122) and SAC with 64-64 networks (-112 / -135 / -122; 4.1 against 12.6 ms). On seed 0, one
+thread, interleaved beside two benchmark jobs, TD3 took 10.9 CPU s at 128-128 against 18.1-19.5 at 256-256 and DDPG
+10.8-11.3 against 18.0-18.2 (2026-12-24, benchmarks/JOURNAL.md). TD7 keeps its
 defaults because no cheaper setting held: with batch 64 it reached -367 at 5k on seed 0, with 64-wide layers it
 held a -660 policy checkpoint from 4k to 10k steps on seed 2; at 5k steps 128-wide layers and embeddings gave -213 /
 -139 / -322 and batch 128 -994 on seed 0 (2026-12-23). Nor did the others' alternatives: with 64-64
