@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -95,6 +96,48 @@ def test_sigkill_then_resume_auto_is_the_uninterrupted_run(case, tmp_path):
     events = EventAccumulator(str(cut / "tb"))
     events.Reload()
     assert [e.step for e in events.Scalars("eval/return_mean")] == [int(s) for s in column(ref / "eval.csv")]
+
+
+def eval_row(step: int, value: float) -> dict[str, float]:
+    return {"step": step, "episodes": 1, "return_mean": value, "return_std": 0.0, "return_min": value,
+            "return_max": value, "length_mean": 200.0}
+
+
+def test_a_resume_opened_in_the_cut_runs_second_is_read_after_it(tmp_path):
+    """TensorBoard reads a run's event files in name order: the second the writer opened, the host, then the pid. A
+    resume in the same second as the run it continues (killed within a second of its start) and from a lower pid was
+    read first, so its purge of the steps past the checkpoint came before them: on the AVX-512 EPYC two SIGKILL cases
+    above read eval steps 600, 900, 300. The killed run's file is named here as such a run's would be."""
+    from rl_cli.rundir.logs import RunLogger
+
+    first = RunLogger(tmp_path, total_steps=300, progress=False).open()
+    for step in (100, 200, 300):
+        first.log_eval(eval_row(step, float(step)))
+    first.close()
+    (cut,) = (tmp_path / "tb").glob("events.out.tfevents.*")
+    # this second, and a pid that sorts after every real one ("99999999" follows any pid of up to 7 digits)
+    cut.rename(cut.with_name(f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.99999999.0"))
+    resumed = RunLogger(tmp_path, total_steps=300, progress=False, resume_step=200).open()
+    resumed.log_eval(eval_row(300, -1.0))
+    resumed.close()
+    events = EventAccumulator(str(tmp_path / "tb"))
+    events.Reload()
+    assert [(e.step, e.value) for e in events.Scalars("eval/return_mean")] == [(100, 100.0), (200, 200.0),
+                                                                               (300, -1.0)]
+
+
+def test_a_clock_behind_the_event_files_is_waited_for_two_seconds_at_most(tmp_path):
+    """A run continued on a machine whose clock is behind the file's second is not held up for long."""
+    from rl_cli.rundir.logs import EVENT_FILE_WAIT_S, wait_past_event_files
+
+    (tmp_path / f"events.out.tfevents.{2_000_000_000:010d}.host.1.0").touch()
+    slept: list[float] = []
+    wait_past_event_files(tmp_path, clock=lambda: 1_800_000_000.0, sleep=slept.append)
+    assert 0 < sum(slept) <= EVENT_FILE_WAIT_S + 1e-9
+    ticks = iter([1_999_999_999.5, 1_999_999_999.9, 2_000_000_000.0, 2_000_000_001.0])
+    slept.clear()
+    wait_past_event_files(tmp_path, clock=lambda: next(ticks), sleep=slept.append)
+    assert len(slept) == 3  # until the clock is past the file's second, no longer
 
 
 # make test only (16 s of make test-fast on the AVX-512 EPYC): test-fast still resumes a killed run exactly (the

@@ -9,9 +9,10 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
+import re
 import sys
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -146,6 +147,33 @@ class Progress:
             self.bar.close()
 
 
+# an event file's name: events.out.tfevents.<second it was opened>.<host>.<pid>.<n>
+EVENT_FILE_SECOND = re.compile(r"events\.out\.tfevents\.(\d+)\.")
+# how long a writer waits for the clock to pass the newest event file's second (one second covers a resume in the
+# same second as the run it continues; a clock further behind, another machine's, is not waited for)
+EVENT_FILE_WAIT_S = 2.0
+
+
+def wait_past_event_files(tb_dir: Path, clock: Callable[[], float] = time.time,
+                          sleep: Callable[[float], None] = time.sleep) -> None:
+    """Wait until the clock has passed the second in the name of every event file in ``tb_dir`` (at most
+    EVENT_FILE_WAIT_S).
+
+    TensorBoard reads a run's event files in name order and a new writer's file is named by the second it opens,
+    then the host and the pid: a resume opened in the same second as the run it continues (a run killed within a
+    second of its start) was read first when its pid sorted lower, so its purge of the steps after the checkpoint
+    came before them and the curve went 600, 900, 300.
+    """
+    seconds = [int(m.group(1)) for path in tb_dir.glob("events.out.tfevents.*")
+               if (m := EVENT_FILE_SECOND.match(path.name))]
+    if not seconds:
+        return
+    newest, waited = max(seconds), 0.0
+    while int(clock()) <= newest and waited < EVENT_FILE_WAIT_S:
+        sleep(0.05)
+        waited += 0.05
+
+
 class RunLogger:
     """All of a run's logs. With ``resume_step`` it continues them: rows and events after that step are dropped.
 
@@ -172,6 +200,7 @@ class RunLogger:
         purge = None if self.resume_step is None else self.resume_step + 1
         self.train_csv = CsvLog(self.run_dir / "train.csv", self.train_fields, self.resume_step)
         self.eval_csv = CsvLog(self.run_dir / "eval.csv", EVAL_FIELDS, self.resume_step)
+        wait_past_event_files(self.run_dir / "tb")
         self.tb = SummaryWriter(log_dir=str(self.run_dir / "tb"), purge_step=purge)
         self.progress = Progress(self.total_steps, self.show_progress)
         self.opened = True
