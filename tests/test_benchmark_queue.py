@@ -344,6 +344,30 @@ def test_a_new_preset_is_estimated_from_a_local_run_of_its_algorithm_on_that_tas
     assert run.estimated_minutes(queue[0], {})[1] == "measured here (humanoid_seed0)"
 
 
+def test_a_cell_not_started_is_estimated_from_the_median_of_its_names_local_runs(bench, monkeypatch):
+    """Three seeds of SAC Hopper ran here at 0.01, 0.03 and 0.012 s per step (one in a slow stretch of the host):
+    seed 3 is estimated at their median, 0.012 s (60 min per 300k), not at whichever run is listed first; once it
+    has started, its own rate is used."""
+    queue = cells(*(("sac", "hopper", seed, 60) for seed in range(4)))
+    monkeypatch.setattr(run, "read_queue", lambda path=run.QUEUE: queue)
+    monkeypatch.setattr(run, "host_name", lambda: "vm (Fast-AVX2)")
+
+    def local_run(cell, seconds_per_step: float) -> None:
+        cell.run_dir.mkdir(parents=True)
+        rows = ["step,sps,time_s", *(f"{step},50,{(step - 31_000) * seconds_per_step:.1f}"
+                                     for step in range(31_000, 91_000, 1000))]
+        (cell.run_dir / "train.csv").write_text("\n".join(rows) + "\n")
+
+    for cell, rate in zip(queue[:3], (0.01, 0.03, 0.012), strict=True):
+        local_run(cell, rate)
+    minutes, source = run.estimated_minutes(queue[3], {})
+    assert minutes == pytest.approx(0.012 * run.STEPS / 60)
+    assert source == "measured here (hopper_seed0, hopper_seed1, hopper_seed2)"
+    local_run(queue[3], 0.02)
+    minutes, source = run.estimated_minutes(queue[3], {})
+    assert minutes == pytest.approx(0.02 * run.STEPS / 60) and source == "measured here (hopper_seed3)"
+
+
 def test_a_pid_file_whose_pid_is_now_another_process_names_no_driver(bench):
     """driver.pid outlives its driver; if its pid now belongs to an unrelated process (here: a sleep), --pause
     must not stop that process's group."""

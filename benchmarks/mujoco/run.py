@@ -259,20 +259,22 @@ def read_ledger() -> dict[str, dict[str, str]]:
 
 
 def estimated_minutes(cell: Cell, ledger: dict[str, dict[str, str]]) -> tuple[float, str]:
-    """(minutes left for the cell, where the rate came from): a local run of the same queue name and task, else,
-    where that name has no record on the task either, a local run of the same algorithm and task under another
-    queue name (another preset), else the recorded or guessed rate (``recorded_rate``), scaled by how fast this
-    machine runs now where it has run cells (``speed_here``)."""
+    """(minutes left for the cell, where the rate came from): the cell's own run where it has started, else the
+    median of the local runs of the same queue name and task, else, where that name has no record on the task
+    either, the median of the local runs of the same algorithm and task under other queue names (other presets),
+    else the recorded or guessed rate (``recorded_rate``), scaled by how fast this machine runs now where it has
+    run cells (``speed_here``)."""
     left = max(0, cell.until - checkpoint_step(cell.run_dir))
-    local = [cell.run_dir, *sorted((SWEEP / cell.name).glob(f"{cell.env}_seed*"))]
+    siblings = [d for d in sorted((SWEEP / cell.name).glob(f"{cell.env}_seed*")) if d != cell.run_dir]
+    tiers = [[cell.run_dir], siblings]  # the run itself, then its queue name's other seeds
     if not any(r["name"] == cell.name and r["env_id"] == cell.env_id for r in ledger.values()):
         kin = sorted({c.name for c in read_queue() if c.algo == cell.algo and c.name != cell.name})
-        local += [d for name in kin for d in sorted((SWEEP / name).glob(f"{cell.env}_seed*"))]
-    for run_dir in local:
-        rate = learning_seconds_per_step(run_dir)
-        if rate is not None:
-            where = run_dir.name if run_dir.parent.name == cell.name else f"{run_dir.parent.name}/{run_dir.name}"
-            return left * rate / 60, f"measured here ({where})"
+        tiers.append([d for name in kin for d in sorted((SWEEP / name).glob(f"{cell.env}_seed*"))])
+    for tier in tiers:
+        rates = {d: rate for d in tier if (rate := learning_seconds_per_step(d)) is not None}
+        if rates:  # the median of the tier's runs: one slow stretch of the host does not set the estimate
+            where = ", ".join(d.name if d.parent.name == cell.name else f"{d.parent.name}/{d.name}" for d in rates)
+            return left * statistics.median(rates.values()) / 60, f"measured here ({where})"
     factor, measured = speed_here(ledger)
     if not measured:
         rate, source = recorded_rate(cell, ledger)
