@@ -1,7 +1,10 @@
 # rl_cli: `make train` sets everything up and runs the quick-start training; `make test` sets up and runs the tests.
 PYTHON      ?= python3
 VENV        ?= .venv
-# CPU torch goes in first so that nothing pulls a multi-GB CUDA build; override for another build, e.g.
+# torch goes in first, pinned, so that no dependency pulls another build (a multi-GB CUDA one); TORCH_INDEX is
+# empty, so the pin comes from the index pip is configured with (this project's machines serve its CPU wheel).
+# Where that index gives a CUDA build (PyPI on Linux x86_64 does), take PyTorch's CPU index or another build:
+#   make train TORCH_INDEX='--index-url https://download.pytorch.org/whl/cpu'
 #   make TORCH_SPEC='torch==2.5.1' TORCH_INDEX='--index-url https://download.pytorch.org/whl/cu124'
 TORCH_SPEC  ?= torch==2.13.0
 TORCH_INDEX ?=

@@ -15,6 +15,8 @@ markdown_extensions:
       base_path: [benchmarks/mujoco/results]
       check_paths: true
 validation:
+  nav:
+    omitted_files: warn
   links:
     not_found: warn
     anchors: warn

@@ -14,7 +14,7 @@ defaults:
 
 seed: 0
 device: auto          # auto | cpu | cuda
-threads: null         # torch intra-op threads; null keeps torch's default
+threads: null         # torch intra-op threads; null follows the machine's load (up to torch's default)
 compile: false        # torch.compile the losses (same maths; compile time vs steady-state speed)
 precision: fp32       # fp32 | bf16: bf16 matrix products in the updates (CPUs with AMX/AVX512-BF16, CUDA)
 total_steps: 1000000  # environment steps, summed over vectorised envs
