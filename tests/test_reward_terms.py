@@ -24,6 +24,18 @@ def test_v4_pays_no_contact_cost_and_the_healthy_reward_of_the_falling_step():
     assert reward_terms.v4_return(3.0, {"reward_forward": 3.0}, 0.0, terminated=False) == 3.0  # HalfCheetah
 
 
+@pytest.mark.parametrize(("task", "start"), [("Hopper-v5", 1.25), ("Ant-v5", 0.75)])
+def test_torso_height_reads_the_root_bodys_height_of_planar_and_free_bodies(task, start):
+    """After reset both stand at their model's start height (within the reset noise): a planar walker's height is
+    qpos[1] (qpos[2] is its angle), a free body's qpos[2] (qpos[1] is its y)."""
+    import gymnasium as gym
+
+    env = gym.make(task)
+    env.reset(seed=0)
+    assert reward_terms.torso_height(env.unwrapped) == pytest.approx(start, abs=0.11)
+    env.close()
+
+
 def test_on_a_hopper_checkpoint_the_terms_add_up_to_rl_evals_returns(tmp_path):
     train(compose_cfg(["env=hopper", "algo=td3", "total_steps=300", "learning_starts=200", "algo.batch_size=64",
                        "eval.every=300", "eval.episodes=2", "checkpoint.every=300", "log.progress=false",
@@ -37,4 +49,5 @@ def test_on_a_hopper_checkpoint_the_terms_add_up_to_rl_evals_returns(tmp_path):
         assert sum(r.terms.values()) == pytest.approx(r.episode_return, abs=1e-6)
         assert r.terms["reward_survive"] == (r.length - 1 if r.terminated else r.length)  # v5: not on the fall
         assert r.v4 == pytest.approx(r.episode_return + (1.0 if r.terminated else 0.0))
+        assert r.healthy_range == (0.7, float("inf")) and (r.end_height is None) == (not r.terminated)
     assert any(r.terminated for r in results)  # an untrained hopper falls within its 1000 steps

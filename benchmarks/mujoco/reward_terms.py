@@ -11,7 +11,9 @@ This is v4's reward on v5's trajectory: the observation (Ant's contact forces, w
 and, on Walker2d, the feet's friction also differ between the versions and change the trajectory itself.
 
 For each of --episodes deterministic episodes (seeded as rl-eval seeds them) it prints the return, the sum of each
-`info["reward_*"]` term, and the v4 return; then the means.
+`info["reward_*"]` term, and the v4 return; then the means. An episode that terminated early is shown with the torso's
+height at its end beside the task's healthy range: on Ant, for one, an episode can end by the torso rising above
+1.0 m (a jump), not only by a fall.
 
     python benchmarks/mujoco/reward_terms.py outputs/benchmark/mujoco/sac-bhatt/ant_seed0/checkpoints/last.pt
     python benchmarks/mujoco/reward_terms.py RUN_DIR/checkpoints/step_0000150000.pt --episodes 10
@@ -34,12 +36,22 @@ def v4_return(v5_return: float, terms: dict[str, float], healthy_reward: float, 
     return v5_return - terms.get("reward_contact", 0.0) + (healthy_reward if terminated else 0.0)
 
 
+def torso_height(unwrapped) -> float:
+    """The root body's height: qpos[2] under a free joint (Ant, Humanoid), qpos[1] for the planar walkers."""
+    import mujoco
+
+    free = unwrapped.model.njnt and unwrapped.model.jnt_type[0] == mujoco.mjtJoint.mjJNT_FREE
+    return float(unwrapped.data.qpos[2 if free else 1])
+
+
 class RewardTerms(gym.Wrapper):
-    """Sums each step's ``info["reward_*"]`` terms over the episode and notes whether it terminated."""
+    """Sums each step's ``info["reward_*"]`` terms over the episode and notes whether it terminated, and at
+    what torso height (MuJoCo tasks)."""
 
     def reset(self, **kwargs):
         self.sums: dict[str, float] = {}
         self.terminated = False
+        self.end_height: float | None = None
         return self.env.reset(**kwargs)
 
     def step(self, action):
@@ -48,6 +60,8 @@ class RewardTerms(gym.Wrapper):
             if key.startswith("reward_"):
                 self.sums[key] = self.sums.get(key, 0.0) + float(value)
         self.terminated = bool(terminated)
+        if terminated and hasattr(self.env.unwrapped, "data"):
+            self.end_height = torso_height(self.env.unwrapped)
         return obs, reward, terminated, truncated, info
 
 
@@ -59,9 +73,15 @@ class EpisodeTerms:
     episode_return: float
     terms: dict[str, float]
     v4: float
+    end_height: float | None = None  # the torso's height where the episode terminated
+    healthy_range: tuple[float, float] | None = None
 
     def line(self) -> str:
         end = "terminated" if self.terminated else "time limit"
+        if self.end_height is not None:
+            end += f" at torso height {self.end_height:.2f}"
+            if self.healthy_range is not None:
+                end += f", healthy {self.healthy_range[0]:g}-{self.healthy_range[1]:g}"
         terms = ", ".join(f"{key} {value:.1f}" for key, value in self.terms.items())
         return (f"seed {self.seed}: {self.length} steps ({end}), return {self.episode_return:.1f} ({terms}); "
                 f"v4's reward on this trajectory {self.v4:.1f}")
@@ -80,13 +100,15 @@ def measure(path: Path, episodes: int) -> tuple[dict, list[EpisodeTerms]]:
     agent = build_policy(config, state["agent"], env.observation_space.shape[0], env.action_space.shape[0],
                          source=path)
     healthy_reward = float(getattr(env.unwrapped, "_healthy_reward", 0.0))  # HalfCheetah has none
+    healthy_range = getattr(env.unwrapped, "_healthy_z_range", None)
     first_seed = int(config["seed"]) + int(config["eval"]["seed_offset"])
     results = []
     try:
         for seed in range(first_seed, first_seed + episodes):
             total, length = play_episode(agent, env, seed)  # the episode rl-eval scores with this seed
             results.append(EpisodeTerms(seed, length, env.terminated, total, dict(env.sums),
-                                        v4_return(total, env.sums, healthy_reward, env.terminated)))
+                                        v4_return(total, env.sums, healthy_reward, env.terminated),
+                                        env.end_height, tuple(healthy_range) if healthy_range else None))
     finally:
         env.close()
     return state, results
@@ -106,6 +128,11 @@ def main() -> int:
     v5 = np.mean([r.episode_return for r in results])
     v4 = np.mean([r.v4 for r in results])
     print(f"  mean return {v5:.1f}; v4's reward on the same episodes {v4:.1f} ({v4 - v5:+.1f})")
+    ends = [r for r in results if r.terminated]
+    if ends and ends[0].healthy_range is not None:
+        above = sum(r.end_height is not None and r.end_height > ends[0].healthy_range[1] for r in ends)
+        print(f"  {len(ends)} of {len(results)} episodes terminated, {above} of them with the torso above the "
+              f"healthy range")
     return 0
 
 
