@@ -234,10 +234,10 @@ def test_a_sigterm_lets_the_running_run_note_its_end_and_starts_no_other_cell(be
 
 DRIVER_WITH_A_RUN = """
 import signal, subprocess, sys
+signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(7))  # before the pid file says it is ready
 run = subprocess.Popen(["sleep", "60"])  # a run in the driver's process group
 with open(sys.argv[3], "w") as out:
     out.write(str(run.pid))
-signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(7))
 run.wait()
 """
 

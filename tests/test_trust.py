@@ -347,8 +347,13 @@ def test_a_full_disk_under_rl_report_and_rl_export_names_the_file_and_the_retry_
     bindir = Path(sys.executable).parent
     report = [str(bindir / "rl-report"), str(sweep)]
     export = [str(bindir / "rl-export"), f"run={sweep / 'run'}", "format=torchscript", f"out={tmp_path / 'p.pt'}"]
+    # matplotlib's font cache is built before the limit, as on any machine where it has run once: building it under
+    # the limit adds matplotlib's and fontconfig's own complaints to stderr (seen on a fresh machine)
+    env = {**os.environ, "MPLCONFIGDIR": str(tmp_path / "matplotlib")}
+    subprocess.run([sys.executable, "-c", "import matplotlib.font_manager"], env=env, check=True, timeout=300)
     for command, target in ((report, sweep / "curves.png"), (export, tmp_path / "p.pt")):
-        result = subprocess.run(command, capture_output=True, text=True, timeout=300, preexec_fn=_limited(20_000))
+        result = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env,
+                                preexec_fn=_limited(20_000))
         line = one_error_line(result, f"cannot write {target}: File too large", code=1)
         assert not target.exists() and not list(target.parent.glob(f".{target.name}*")), line
     assert sorted(p.name for p in sweep.iterdir()) == ["run"]  # nothing cut short: the retry is not refused
