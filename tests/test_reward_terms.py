@@ -17,7 +17,7 @@ reward_terms = sys.modules.setdefault("reward_terms", importlib.util.module_from
 SPEC.loader.exec_module(reward_terms)
 
 
-def test_v4_pays_no_contact_cost_and_the_healthy_reward_of_the_falling_step():
+def test_v4_pays_no_contact_cost_and_the_healthy_reward_of_the_terminating_step():
     terms = {"reward_forward": 10.0, "reward_ctrl": -2.0, "reward_contact": -0.5, "reward_survive": 7.0}
     assert reward_terms.v4_return(14.5, terms, 5.0, terminated=True) == 14.5 + 0.5 + 5.0
     assert reward_terms.v4_return(14.5, terms, 5.0, terminated=False) == 14.5 + 0.5
@@ -47,7 +47,7 @@ def test_on_a_hopper_checkpoint_the_terms_add_up_to_rl_evals_returns(tmp_path):
     for r in results:
         assert set(r.terms) == {"reward_forward", "reward_ctrl", "reward_survive"}
         assert sum(r.terms.values()) == pytest.approx(r.episode_return, abs=1e-6)
-        assert r.terms["reward_survive"] == (r.length - 1 if r.terminated else r.length)  # v5: not on the fall
+        assert r.terms["reward_survive"] == (r.length - 1 if r.terminated else r.length)  # v5: not on the last step
         assert r.v4 == pytest.approx(r.episode_return + (1.0 if r.terminated else 0.0))
         assert r.healthy_range == (0.7, float("inf")) and (r.end_height is None) == (not r.terminated)
     assert any(r.terminated for r in results)  # an untrained hopper falls within its 1000 steps

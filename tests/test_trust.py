@@ -348,7 +348,7 @@ def test_a_full_disk_under_rl_report_and_rl_export_names_the_file_and_the_retry_
     report = [str(bindir / "rl-report"), str(sweep)]
     export = [str(bindir / "rl-export"), f"run={sweep / 'run'}", "format=torchscript", f"out={tmp_path / 'p.pt'}"]
     # matplotlib's font cache is built before the limit, as on any machine where it has run once: building it under
-    # the limit adds matplotlib's and fontconfig's own complaints to stderr (seen on a fresh machine)
+    # the limit adds two lines about that cache to stderr (seen on a fresh machine)
     env = {**os.environ, "MPLCONFIGDIR": str(tmp_path / "matplotlib")}
     subprocess.run([sys.executable, "-c", "import matplotlib.font_manager"], env=env, check=True, timeout=300)
     for command, target in ((report, sweep / "curves.png"), (export, tmp_path / "p.pt")):

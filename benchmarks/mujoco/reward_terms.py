@@ -3,7 +3,7 @@
 The published SAC figures are on gymnasium's v4 tasks and the benchmark's cells on v5. For Hopper, Walker2d, Ant
 and Humanoid, v5's reward differs from v4's (with the default arguments) in two terms only: v5 always charges the
 contact cost (`info["reward_contact"]`; v4's default left it out), and v5 withholds the healthy reward on the step
-that ends an episode by falling (v4 paid it on every step when episodes end on falling). So, on one trajectory,
+that ends an episode by leaving the healthy range (v4 paid it on every step, that one included). So, on one trajectory,
 
     v4 return = v5 return - reward_contact summed over the episode + healthy_reward if the episode terminated.
 
